@@ -175,10 +175,11 @@ def _plain(cfg: dict) -> dict:
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ; keys only one side has (a newer default) are not compared."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
-        for key in sorted(set(a) | set(b)):
-            out += _differences(a.get(key), b.get(key), f"{prefix}{key}.")
+        for key in sorted(set(a) & set(b)):
+            out += _differences(a[key], b[key], f"{prefix}{key}.")
         return out
     return [] if a == b else [f"{prefix[:-1]} ({a!r} vs {b!r})"]
 

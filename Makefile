@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench-speed bench-accuracy bench-graph clean-venv
+.PHONY: demo test lint test-slow bench-speed bench-accuracy bench-graph clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -15,8 +15,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/transcamp demo --out runs/demo
 
-test: $(STAMP)
+test: lint
 	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check transcamp tests
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
@@ -27,8 +30,12 @@ bench-speed: $(STAMP)
 bench-graph: $(STAMP)
 	$(VENV)/bin/transcamp bench graph --out runs/bench/graph.json
 
+# the command of BENCHMARKS.md
 bench-accuracy: $(STAMP)
-	$(VENV)/bin/transcamp bench accuracy --out runs/bench/accuracy
+	$(VENV)/bin/transcamp bench accuracy --captures fox,kitti_seq1 \
+	    --variants transcamp,no-mpnn,graph,temporal,posenet,retrieval --seed 0,1,2 --out runs/bench/accuracy \
+	    --steps 1200 --set loss.rho=l1 --set graph.two_view=true --set fox:graph.skip=3 \
+	    --set kitti_seq1:graph.skip=4 --test-skip 1
 
 clean-venv:
 	rm -rf $(VENV)

@@ -18,7 +18,8 @@ def write_export(root, n=12):
         M = np.eye(4)
         M[:3, 3] = [i, 0, 0]
         np.savetxt(root / "pose" / f"{i}.txt", M)
-    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", [[1170, 0, 647, 0], [0, 1170, 483, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.savetxt(root / "intrinsic" / "intrinsic_color.txt",
+               [[1170, 0, 647, 0], [0, 1170, 483, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
 
 
 def test_scannet_export(tmp_path):

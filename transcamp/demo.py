@@ -47,7 +47,8 @@ def _scene(out: Path, params: dict, seed: int) -> tuple[Path, bool]:
         want = dict(params, seed=seed)
         if all(have.get(k) == v for k, v in want.items()):
             return scene, False
-        raise TransCampError(f"--out {out}: {meta} holds another scene ({', '.join(f'{k}={have.get(k)}' for k in want)}); "
+        held = ", ".join(f"{k}={have.get(k)}" for k in want)
+        raise TransCampError(f"--out {out}: {meta} holds another scene ({held}); "
                              "choose another --out for this demo mode")
     synthesize(scene, seed=seed, progress=False, **params)
     return scene, True

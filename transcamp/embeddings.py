@@ -109,22 +109,6 @@ class BackboneEncoder:
         return _pool(self.net(batch)).float().cpu()
 
 
-def _augmenter(seed: int):
-    """The project's photometric augmentation with a generator seeded per (image, copy)."""
-    from transcamp.preprocess import PhotometricAugment
-
-    aug = PhotometricAugment()
-
-    def apply(img: np.ndarray, frame_seed: int) -> np.ndarray:
-        return aug(img, np.random.default_rng([seed, frame_seed]))
-
-    return apply
-
-
-def _name_seed(name: str, copy: int) -> int:
-    return int.from_bytes(hashlib.sha1(f"{name}#{copy}".encode()).digest()[:4], "little")
-
-
 def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = "efficientnet_lite0",
                        weights: str | None = "imagenet", short_side: int = 256, copies: int = 0,
                        seed: int = 0, batch_size: int = 16, device: str | torch.device = "cpu",
@@ -134,7 +118,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
     Entry 0 along the first axis is the plain image, entries ``1..copies`` augmented copies.
     Features already in ``cache_dir`` are read back, the rest computed and written batch by batch.
     """
-    from transcamp.preprocess import load_image
+    from transcamp.preprocess import augmented_copy, load_image
 
     frames = list(frames)
     if not frames:
@@ -151,7 +135,6 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
         if todo:
             if encoder is None:
                 encoder = BackboneEncoder(backbone, weights, short_side, device)
-            augment = _augmenter(seed) if copy else None
             label = f"embeddings {backbone}" + (f" (augmented copy {copy}/{copies})" if copy else "")
             bar = tqdm(total=len(todo), desc=label, unit="img", disable=not progress, leave=False)
             for start in range(0, len(todo), batch_size):
@@ -165,7 +148,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
                     except Exception as exc:
                         raise TransCampError(
                             f"embeddings: cannot read image {by_name[name].image}: {exc}") from exc
-                    images.append(augment(img, _name_seed(name, copy)) if augment else img)
+                    images.append(augmented_copy(img, name, copy, seed) if copy else img)
                 store.add(chunk, _encode_mixed(encoder, images))
                 bar.update(len(chunk))
             bar.close()

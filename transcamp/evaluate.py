@@ -167,7 +167,8 @@ def _pick_window(extras: dict, requested: int | None) -> int | None:
     usable = [k for k, a in enumerate(extras["attention"]) if a is not None and len(windows[k]) > 1]
     if requested is not None:
         if not 0 <= requested < len(windows):
-            raise TransCampError(f"--graph-window {requested}: there are {len(windows)} windows (0..{len(windows) - 1})")
+            raise TransCampError(f"--graph-window {requested}: there are {len(windows)} windows "
+                                 f"(0..{len(windows) - 1})")
         return requested if requested in usable else None
     if not usable:
         return None

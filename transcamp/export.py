@@ -12,7 +12,9 @@ and outputs ``q [B,N,4]`` (unit, w >= 0), ``t [B,N,3]`` **in world units** (the 
 ``PoseNormalizer`` is folded in) and ``attention [B,N,N]``. With ``--with-backbone`` the first
 input is ``images [B,N,3,H,W]`` float32 RGB in ``[0, 255]`` (the backbone's normalisation is
 folded in) instead of ``features``. The input names, shapes and the run are recorded in the file
-(TorchScript: extra file ``transcamp.json``; ONNX: metadata ``transcamp``).
+(TorchScript: extra file ``transcamp.json``; ONNX: metadata ``transcamp``). A run that
+fine-tuned its backbone (``backbone.freeze`` partial or none) exports only ``--with-backbone``,
+with its own fine-tuned weights.
 
 After writing, the export is checked against the PyTorch model on a random batch (and a second
 window size) and the largest difference is printed; ``--no-verify`` skips this.
@@ -21,6 +23,7 @@ window size) and the largest difference is printed; ``--no-verify`` skips this.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import warnings
 from pathlib import Path
@@ -120,16 +123,26 @@ def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
     if not isinstance(run.model, nn.Module):
         raise TransCampError(f"--run {run.run_dir}: variant {run.variant} has no network to export "
                              "(retrieval is a nearest-neighbour lookup)")
+    model = run.model.cpu().eval()
+    tuned = getattr(model, "backbone", None)
+    if tuned is not None and not with_backbone:
+        raise TransCampError(f"--run {run.run_dir}: this run fine-tuned its backbone "
+                             f"(backbone.freeze={run.config['backbone']['freeze']}), so features of the "
+                             "ImageNet backbone would not match it: export with --with-backbone")
     backbone = image_mean = image_std = None
     if with_backbone:
         from transcamp.model import build_backbone
         from transcamp.preprocess import ImageNormalizer
 
         bb = run.config["backbone"]
-        backbone = build_backbone(bb["name"], str(bb["weights"]), "all").eval()
+        if tuned is not None:
+            model = copy.copy(model)  # the wrapper runs the fine-tuned backbone itself, on every node
+            model._modules = dict(model._modules, backbone=None)  # own module table: run.model keeps its backbone
+            backbone = tuned
+        else:
+            backbone = build_backbone(bb["name"], str(bb["weights"]), "all").eval()
         norm = ImageNormalizer.for_backbone(bb["name"])
         image_mean, image_std = norm.mean, norm.std
-    model = run.model.cpu().eval()
     return ExportedNetwork(model, run.normalizer.mean, run.normalizer.scale, model_uses_corr(model), backbone,
                            image_mean, image_std).eval()
 
@@ -251,7 +264,8 @@ def export_onnx(net: ExportedNetwork, inputs: List[torch.Tensor], path: Path, me
     proto = onnx.load(str(path))
     fixed = fix_bool_eyelike(proto)
     if fixed:
-        meta["onnx_rewrites"] = f"{fixed} bool EyeLike node(s) (torch.eye(..., dtype=torch.bool)) computed in float + Cast"
+        meta["onnx_rewrites"] = (f"{fixed} bool EyeLike node(s) (torch.eye(..., dtype=torch.bool)) computed in "
+                                 "float + Cast")
     entry = proto.metadata_props.add()
     entry.key, entry.value = "transcamp", json.dumps(meta)
     onnx.save(proto, str(path))

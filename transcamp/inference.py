@@ -34,7 +34,8 @@ def window_graph(graph_cache, names: Sequence[str]):
 
 def assemble_batch(window_frames: Sequence[Sequence], graphs: Sequence, node_features: Sequence[torch.Tensor],
                    normalizers: Sequence | None = None) -> dict:
-    """Model batch from per-window frames, ViewGraphs and ``[n,C]`` features.
+    """Model batch from per-window frames, ViewGraphs and ``[n,C]`` features (or ``[n,3,H,W]``
+    images, which become ``batch["images"]``, for a model with its own backbone).
 
     ``normalizers`` (one per window) adds the targets ``q_gt``/``t_gt`` (translation normalised).
     """
@@ -42,13 +43,12 @@ def assemble_batch(window_frames: Sequence[Sequence], graphs: Sequence, node_fea
 
     batch = collate(list(graphs))
     B, N = batch["node_mask"].shape
-    dim = node_features[0].shape[-1]
-    feats = torch.zeros(B, N, dim, dtype=torch.float32)
+    feats = torch.zeros((B, N) + tuple(node_features[0].shape[1:]), dtype=torch.float32)
     order = torch.zeros(B, N, dtype=torch.long)
     for b, f in enumerate(node_features):
         feats[b, : f.shape[0]] = f
         order[b, : f.shape[0]] = torch.arange(f.shape[0])
-    batch["features"], batch["order"] = feats, order
+    batch["images" if feats.dim() == 5 else "features"], batch["order"] = feats, order
     if normalizers is not None:
         q_gt = torch.zeros(B, N, 4)
         q_gt[..., 0] = 1
@@ -68,7 +68,8 @@ def make_batch(frames: Sequence, windows: Sequence[Sequence[int]], graph_cache, 
                normalizer=None, targets: bool = False) -> dict:
     """Model batch of ``windows`` (lists of indices into ``frames``) from one graph cache.
 
-    ``node_features[b]`` is the ``[n_b, C]`` feature of window ``b``'s frames; ``graph_cache``
+    ``node_features[b]`` is the ``[n_b, C]`` feature (or ``[n_b,3,H,W]`` image) of window ``b``'s
+    frames; ``graph_cache``
     ``None`` gives graphs of isolated nodes (the PoseNet variant needs no matching);
     ``targets`` adds ``q_gt``/``t_gt`` (translation normalised with ``normalizer``).
     """
@@ -105,7 +106,7 @@ def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddi
 def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tensor, normalizer,
                    window_size: int, skip: int = 1, device: str | torch.device = "cpu",
                    batch_windows: int = 8, progress: bool = False,
-                   unordered: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
+                   unordered: bool = False, images=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Predict the pose of every frame exactly once.
 
     ``embeddings [M,C]`` aligned with ``frames``; ``graph_cache`` a ``prepare.GraphCache`` holding
@@ -115,6 +116,8 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
     ``windows`` (list of index lists), ``attention`` (per window ``[n,n]`` numpy, or None),
     ``edges`` (per window ``[n,n]`` bool edge mask of the input graph). ``unordered``: windows of
     each frame and its most similar frames (``neighbour_windows``) instead of capture order.
+    ``images`` (a ``preprocess.FrameImages``) feeds images instead of ``embeddings`` to a model
+    with a fine-tuned backbone of its own; ``embeddings`` then only order unordered windows.
     """
     from transcamp.poses import quat_canonical, quat_normalize
 
@@ -127,6 +130,9 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
         raise TransCampError(f"predict_frames: {embeddings.shape[0]} embeddings for {len(frames)} frames")
     if _is_retrieval(model):
         return _predict_retrieval(model, embeddings)
+    if getattr(model, "backbone", None) is not None and images is None:
+        raise TransCampError("predict_frames: this model fine-tuned its backbone and needs the frames' images "
+                             "(images=FrameImages(...), e.g. train.image_source(config))")
     device = torch.device(device)
     windows, keep = inference_windows(frames, window_size, skip, embeddings, unordered)
     M = len(frames)
@@ -145,7 +151,7 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
             starts = tqdm(starts, desc="predict", unit="batch", leave=False)
         for start in starts:
             chunk = windows[start:start + batch_windows]
-            feats = [embeddings[w] for w in chunk]
+            feats = [images([frames[i] for i in w]) if images is not None else embeddings[w] for w in chunk]
             batch = to_device(make_batch(frames, chunk, graph_cache, feats), device)
             out = model(batch)
             q = out["q"].float().cpu().numpy()
@@ -242,6 +248,14 @@ class Run:
 
         return embed(frames, self.cache_dir(cache_dir), self.config["backbone"], device, progress=progress)[0]
 
+    def image_source(self):
+        """The image loader its model needs (``FrameImages``) when the run fine-tuned its backbone, else None."""
+        if getattr(self.model, "backbone", None) is None:
+            return None
+        from transcamp.train import image_source
+
+        return image_source(self.config)
+
     def graph_cache(self, frames: Sequence, cache_dir=None, progress: bool = True):
         """The view-graph cache of ``frames`` with this run's graph settings (None when unused)."""
         if not self.uses_graph:
@@ -260,7 +274,8 @@ class Run:
         graph = self.graph_cache(frames, cache_dir, progress)
         model = self.model.to(device) if isinstance(self.model, torch.nn.Module) else self.model
         return predict_frames(model, frames, graph, emb, normalizer if normalizer is not None else self.normalizer,
-                              self.window_size, self.skip, device, progress=progress, unordered=self.unordered)
+                              self.window_size, self.skip, device, progress=progress, unordered=self.unordered,
+                              images=self.image_source())
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Run:
@@ -299,7 +314,8 @@ def model_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu"):
         return build_retrieval(ckpt["retrieval"])
     from transcamp.train import build_network
 
-    model = build_network(ckpt["variant"], ckpt["model_config"], ckpt["feature_dim"])
+    backbone = (ckpt.get("config") or {}).get("backbone")
+    model = build_network(ckpt["variant"], ckpt["model_config"], ckpt["feature_dim"], backbone, load_weights=False)
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval()
 

@@ -240,7 +240,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
 
         model = run.model.to(device) if isinstance(run.model, torch.nn.Module) else run.model
         q, t, extras = predict_frames(model, frames, graph, emb, run.normalizer, window, skip, device,
-                                      progress=progress)
+                                      progress=progress, images=run.image_source())
     names = [f.name for f in frames]
     no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)
     mode = "sequential" if sequential else "unordered"

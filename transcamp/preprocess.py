@@ -1,4 +1,5 @@
-"""Image loading/resizing, image normalisation, translation normalisation, photometric augmentation.
+"""Image loading/resizing, image normalisation, translation normalisation, photometric augmentation,
+and the image loader of a fine-tuned backbone (:class:`FrameImages`).
 
 Images are scaled so that the short side is 256 (the paper's 341x256 for 4:3 frames) keeping the
 aspect ratio. Translations are normalised with training statistics — a mean and ONE scalar scale,
@@ -8,6 +9,7 @@ anything geometric would invalidate the poses.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -189,3 +191,59 @@ class PhotometricAugment:
             hsv[..., 0] = (hsv[..., 0].astype(np.int32) + int(round(h * 256))) % 256
             out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
         return out
+
+
+def augmented_copy(image: np.ndarray, name: str, copy: int, seed: int = 0) -> np.ndarray:
+    """Copy ``copy`` (>= 1) of frame ``name``: photometric jitter fixed by ``(seed, name, copy)``.
+
+    The same function makes the cached augmented features (frozen backbone) and the augmented
+    images of a fine-tuned backbone, so both training modes see the same augmented copies.
+    """
+    frame_seed = int.from_bytes(hashlib.sha1(f"{name}#{copy}".encode()).digest()[:4], "little")
+    return PhotometricAugment()(image, np.random.default_rng([seed, frame_seed]))
+
+
+class FrameImages:
+    """Frames -> normalised image tensors ``[n,3,H,W]`` for a backbone that trains (fine-tuning).
+
+    Images are resized to ``short_side`` as for the cached features; a batch needs one size, so
+    every image is resized to the size of the first one this loader read (frames of one dataset
+    share it; a dataset of another aspect ratio is stretched, and a one-time note says so).
+    Decoded images are kept in memory up to ``cache_mb`` (they are read again every epoch).
+    """
+
+    def __init__(self, backbone: str, short_side: int = 256, seed: int = 0, cache_mb: float = 1024.0):
+        self.short_side, self.seed = int(short_side), int(seed)
+        self.normalize = ImageNormalizer.for_backbone(backbone)
+        self.size: tuple[int, int] | None = None
+        self._cache: dict[str, np.ndarray] = {}
+        self._bytes, self._limit = 0, int(cache_mb * 2**20)
+        self._stretched = False
+
+    def _image(self, frame) -> np.ndarray:
+        key = str(frame.image)
+        img = self._cache.get(key)
+        if img is None:
+            img = load_image(frame.image, self.short_side)
+            h, w = img.shape[:2]
+            if self.size is None:
+                self.size = (w, h)
+            elif (w, h) != self.size:
+                if not self._stretched:
+                    print(f"transcamp: note: image {frame.image} is {w}x{h} after resizing, the batch size is "
+                          f"{self.size[0]}x{self.size[1]}: such images are stretched to it")
+                    self._stretched = True
+                img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
+            if self._bytes + img.nbytes <= self._limit:
+                self._cache[key] = img
+                self._bytes += img.nbytes
+        return img
+
+    def __call__(self, frames, copies=None) -> torch.Tensor:
+        """``[n,3,H,W]`` of ``frames``; ``copies[i] > 0`` takes augmented copy ``copies[i]``."""
+        out = []
+        for i, frame in enumerate(frames):
+            img = self._image(frame)
+            copy = int(copies[i]) if copies is not None else 0
+            out.append(self.normalize(augmented_copy(img, frame.name, copy, self.seed) if copy else img))
+        return torch.stack(out)

@@ -367,7 +367,7 @@ def _build_scene_cached(seed: int) -> Scene:
     extent = np.zeros((F, 2))
     textures = []
     tex_rng = np.random.default_rng([seed, 11])
-    for f, (lo, hi, axis, side, ns, style, _) in enumerate(specs):
+    for f, (lo, hi, axis, _side, ns, style, _) in enumerate(specs):
         normals[f, axis] = ns
         ua, us, va, vs = _face_frame(axis, ns)
         u_axis[f], u_sign[f], v_axis[f], v_sign[f] = ua, us, va, vs

@@ -3,7 +3,9 @@
 Pipeline: load dataset(s) -> PoseNormalizer fitted on the training split -> frozen-backbone
 embeddings (cached) -> view-graph cache for the train and test splits -> random training windows
 -> model -> GraphLoss -> optimizer (SGD by default, learning rate annealed geometrically from
-``optim.lr_start`` to ``optim.lr_end`` over ``train.steps``, as in the paper).
+``optim.lr_start`` to ``optim.lr_end`` over ``train.steps``, as in the paper). With
+``backbone.freeze`` partial or none the windows carry images instead of cached features and the
+backbone trains with the rest (:func:`fine_tunes`).
 
 A run directory holds ``config.yaml`` (resolved), ``normalizer.json``, ``checkpoint.pt`` (atomic;
 everything needed to continue exactly: weights, optimizer, scheduler, step, RNG states, window
@@ -51,6 +53,8 @@ DEFAULTS: dict[str, Any] = {
         "short_side": 256,
         "batch_size": 16,
         "augment_copies": 0,
+        "freeze": "all",
+        "lr_scale": 1.0,
     },
     "graph": {
         "window": 8,
@@ -108,6 +112,7 @@ DEFAULTS: dict[str, Any] = {
 DATA_KEYS = set(DEFAULTS["data"])
 VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet", "retrieval")
 OPTIMIZERS = ("sgd", "adam", "adamw")
+FREEZE_MODES = ("all", "partial", "none")  # model.backbones.FREEZE_MODES, without importing torch here
 
 
 # --------------------------------------------------------------------------- configuration
@@ -283,6 +288,9 @@ def validate_config(cfg: dict, where: str = "config") -> None:
     for key in ("window", "skip"):
         number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
     number("backbone.augment_copies", cfg["backbone"]["augment_copies"], integer=True)
+    need(cfg["backbone"]["freeze"] in FREEZE_MODES, "backbone.freeze",
+         f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")
+    number("backbone.lr_scale", cfg["backbone"]["lr_scale"], positive=True)
     need(cfg["backbone"]["augment_copies"] >= 0, "backbone.augment_copies", "must be >= 0")
     need(cfg["train"]["device"] in ("auto", "cpu", "cuda") or str(cfg["train"]["device"]).startswith("cuda:"),
          "train.device", f"expected auto, cpu or cuda, got {cfg['train']['device']!r}")
@@ -354,9 +362,30 @@ def embed(frames, cache_root: str | Path, backbone_cfg: dict, device, copies: in
     return feats if copies else feats.unsqueeze(0) if isinstance(feats, torch.Tensor) else feats
 
 
+def fine_tunes(cfg: dict) -> bool:
+    """Whether the run trains (part of) its backbone: images go through the model, not cached features."""
+    return cfg["backbone"].get("freeze", "all") != "all" and cfg["model"]["variant"] != "retrieval"
+
+
+def image_source(cfg: dict):
+    """The image loader of a fine-tuned backbone (``preprocess.FrameImages``), None when frozen."""
+    if not fine_tunes(cfg):
+        return None
+    from transcamp.preprocess import FrameImages
+
+    bb = cfg["backbone"]
+    return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]))
+
+
 @dataclass
 class Part:
-    """One dataset (scene) of a run: frames, normaliser, cached features and view graphs."""
+    """One dataset (scene) of a run: frames, normaliser, cached features and view graphs.
+
+    With a fine-tuned backbone ``images`` loads the frames' images (shared by all parts, so
+    that a batch has one image size) and ``train_feats`` holds only the plain features (for
+    unordered windows and retrieval); ``copies`` is the number of versions of each frame
+    (1 + augmented copies) either way.
+    """
 
     label: str
     units: str
@@ -367,6 +396,8 @@ class Part:
     test_feats: Any = None      # [M_test, C]
     graph: Any = None           # GraphCache of train and test frames (None: no graph needed)
     neighbours: Any = None      # neighbour windows of the training frames (unordered sets)
+    copies: int = 1             # versions of each training frame: plain + augmented copies
+    images: Any = None          # FrameImages when the backbone trains (fine-tuning)
 
 
 def data_sections(cfg: dict) -> list[dict]:
@@ -380,7 +411,9 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
 
     parts = []
     bb = cfg["backbone"]
-    for i, d in enumerate(data_sections(cfg)):
+    images = image_source(cfg)
+    copies = int(bb["augment_copies"])
+    for d in data_sections(cfg):
         ds = load_dataset(d["format"], d["root"], scene=d["scene"], split_every=d["split_every"])
         label = f"{d['format']}:{Path(str(d['root'])).name}" + (f"/{d['scene']}" if d["scene"] else "")
         train = ds.split("train")
@@ -389,7 +422,7 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
         except TransCampError:
             test = []
         normalizer = PoseNormalizer.fit(train)
-        train_feats = embed(train, cache_root, bb, device, int(bb["augment_copies"]), int(cfg["train"]["seed"]),
+        train_feats = embed(train, cache_root, bb, device, 0 if images else copies, int(cfg["train"]["seed"]),
                             progress)
         test_feats = embed(test, cache_root, bb, device, progress=progress)[0] if test else None
         graph = None
@@ -397,7 +430,8 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
             graph = prepare_graph_cache(train, cache_root, cfg["graph"], progress)
             if test:
                 prepare_graph_cache(test, cache_root, cfg["graph"], progress)
-        parts.append(Part(label, ds.units, train, test, normalizer, train_feats, test_feats, graph))
+        parts.append(Part(label, ds.units, train, test, normalizer, train_feats, test_feats, graph,
+                          copies=1 + copies, images=images))
     return parts
 
 
@@ -443,7 +477,7 @@ class WindowSampler:
         items = items[: len(items) - len(items) % chunk]
         out = []
         for p, w in items[self.rank::self.world]:
-            copies = self.parts[p].train_feats.shape[0]
+            copies = self.parts[p].copies
             sel = rng.integers(0, copies, size=len(w)).tolist() if copies > 1 else [0] * len(w)
             out.append((p, w, sel))
         return out
@@ -468,7 +502,9 @@ class WindowSampler:
 
 
 def batch_from_items(parts: list[Part], items) -> tuple[dict, list[list[str]]]:
-    """The training batch of sampler items and, per window, its frame names."""
+    """The training batch of sampler items and, per window, its frame names.
+
+    Nodes carry cached features, or images when the backbone is fine-tuned."""
     import torch
 
     from transcamp.inference import assemble_batch, window_graph
@@ -479,7 +515,10 @@ def batch_from_items(parts: list[Part], items) -> tuple[dict, list[list[str]]]:
         win = [part.train[i] for i in w]
         frames.append(win)
         graphs.append(window_graph(part.graph, [f.name for f in win]))
-        feats.append(part.train_feats[torch.as_tensor(sel), torch.as_tensor(w)])
+        if part.images is not None:
+            feats.append(part.images(win, sel))
+        else:
+            feats.append(part.train_feats[torch.as_tensor(sel), torch.as_tensor(w)])
         norms.append(part.normalizer)
     return assemble_batch(frames, graphs, feats, norms), [[f.name for f in win] for win in frames]
 
@@ -495,16 +534,26 @@ def model_config(cfg: dict) -> dict:
     clash = [k for k in _BACKBONE_MODEL_KEYS if k in mc]
     if clash:
         raise TransCampError(f"config: model.{clash[0]}: the backbone is set in the backbone section "
-                             "(backbone.name, backbone.weights); training uses frozen cached features")
+                             "(backbone.name, backbone.weights, backbone.freeze)")
     return mc
 
 
-def build_network(variant: str, mc: dict, feature_dim: int):
-    """A TransCamP variant on precomputed features of size ``feature_dim``."""
+def build_network(variant: str, mc: dict, feature_dim: int, backbone: dict | None = None,
+                  load_weights: bool = True):
+    """A TransCamP variant: on precomputed features of size ``feature_dim`` when the backbone is
+    frozen, with its own backbone (``backbone.freeze`` partial or none) when it is fine-tuned.
+
+    ``load_weights=False`` does not read the backbone's pretrained weights (a checkpoint has them).
+    """
     from transcamp.model import build_model
 
+    if backbone is not None and backbone.get("freeze", "all") != "all":
+        kwargs = dict(backbone=backbone["name"], backbone_weights=str(backbone["weights"]),
+                      freeze=backbone["freeze"], load_backbone_weights=load_weights)
+    else:
+        kwargs = dict(backbone="none", feature_dim=int(feature_dim))
     try:
-        return build_model(variant, **mc, backbone="none", feature_dim=int(feature_dim))
+        return build_model(variant, **mc, **kwargs)
     except TransCampError as exc:
         raise TransCampError(f"config: model section: {exc}") from exc
     except TypeError as exc:
@@ -520,10 +569,26 @@ def build_loss(loss_cfg: dict):
         raise TransCampError(f"config: loss section: {exc}") from exc
 
 
+def param_groups(model, backbone_lr_scale: float = 1.0) -> list[dict]:
+    """Trainable parameters; a fine-tuned backbone's in their own group at ``lr * backbone_lr_scale``."""
+    head, body = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (body if name.startswith("backbone.") else head).append(p)
+    groups = [{"params": head, "lr_scale": 1.0}]
+    if body:
+        groups.append({"params": body, "lr_scale": float(backbone_lr_scale)})
+    return groups
+
+
 def build_optimizer(params, optim_cfg: dict):
+    """The optimiser; ``params`` may be :func:`param_groups` (each group's ``lr_scale`` applied)."""
     import torch
 
     name, lr, wd = optim_cfg["name"], float(optim_cfg["lr_start"]), float(optim_cfg["weight_decay"])
+    params = list(params)
+    if params and isinstance(params[0], dict):
+        params = [dict(g, lr=lr * float(g.get("lr_scale", 1.0))) for g in params]
     if name == "sgd":
         return torch.optim.SGD(params, lr=lr, momentum=float(optim_cfg["momentum"]),
                                nesterov=bool(optim_cfg["nesterov"]), weight_decay=wd)
@@ -740,7 +805,7 @@ def evaluate_parts(model, parts: list[Part], cfg: dict, device) -> dict:
         q, t, _ = predict_frames(model, part.test, part.graph, part.test_feats, part.normalizer,
                                  window_size=int(cfg["graph"]["window"]), skip=int(cfg["graph"]["skip"]),
                                  device=device, batch_windows=int(cfg["train"]["batch"]),
-                                 unordered=bool(cfg["graph"]["unordered"]))
+                                 unordered=bool(cfg["graph"]["unordered"]), images=part.images)
         te, re = pose_errors(q, t, np.stack([f.q for f in part.test]), np.stack([f.t for f in part.test]))
         te_all.append(te)
         re_all.append(re)
@@ -849,15 +914,17 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
         return _store_retrieval(cfg, parts, run_dir, device, dist_info)
 
     seed_everything(seed)
-    model = build_network(variant, mc, feature_dim).to(device)
+    model = build_network(variant, mc, feature_dim, cfg["backbone"]).to(device)
     if init_from is not None and ckpt is None:
         _init_weights(model, Path(init_from), variant)
     loss_fn = build_loss(cfg["loss"])
-    optimizer = build_optimizer([p for p in model.parameters() if p.requires_grad], cfg["optim"])
+    optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
     scheduler = build_scheduler(optimizer, cfg)
-    amp = bool(cfg["train"]["amp"]) and device.type == "cuda"
+    amp = bool(cfg["train"]["amp"])
     amp_dtype = torch.bfloat16 if cfg["train"]["amp_dtype"] == "bfloat16" else torch.float16
-    scaler = torch.amp.GradScaler("cuda", enabled=amp and amp_dtype == torch.float16)
+    if amp and device.type != "cuda" and amp_dtype != torch.bfloat16:
+        raise TransCampError("train.amp on the CPU needs train.amp_dtype=bfloat16 (float16 autocast is CUDA only)")
+    scaler = torch.amp.GradScaler("cuda", enabled=amp and device.type == "cuda" and amp_dtype == torch.float16)
     sampler = WindowSampler(parts, cfg["graph"]["window"], cfg["graph"]["skip"], cfg["train"]["batch"], seed,
                             cfg["train"]["windows_per_epoch"], dist_info.rank, dist_info.world,
                             unordered=bool(cfg["graph"]["unordered"]))
@@ -908,7 +975,7 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
             items = sampler.next_batch()
             batch, names = batch_from_items(parts, items)
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            ctx = torch.autocast("cuda", dtype=amp_dtype) if amp else nullcontext()
+            ctx = torch.autocast(device.type, dtype=amp_dtype) if amp else nullcontext()
             with ctx:
                 out = net(batch)
                 total, terms = loss_fn(out, batch)

@@ -218,7 +218,8 @@ def evaluate_test_skip(run_dir: Path, test_skip: int, thresholds, device: str, p
     emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
     graph = run.graph_cache(frames, cache_root, progress=progress) if run.uses_graph else None
     model = run.model.to(device) if isinstance(run.model, torch.nn.Module) else run.model
-    q, t, _ = predict_frames(model, frames, graph, emb, normalizer, run.window_size, test_skip, device)
+    q, t, _ = predict_frames(model, frames, graph, emb, normalizer, run.window_size, test_skip, device,
+                             images=run.image_source())
     out = run_dir / "eval-test"
     out.mkdir(parents=True, exist_ok=True)
     names = [f.name for f in frames]

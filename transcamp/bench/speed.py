@@ -248,12 +248,15 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
     model_cfg = dict(model_cfg or {})
     settings = GraphSettings(features=features, max_keypoints=max_keypoints, long_side=max(size))
     result: dict = {
-        "device": str(dev), "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor()
-        or platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "device": str(dev),
+        "device_name": (torch.cuda.get_device_name(dev) if dev.type == "cuda"
+                        else platform.processor() or platform.machine()),
+        "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__, "python": platform.python_version(), "image_size": list(size),
         "backbone": backbone, "graph_settings": settings.to_dict(), "repeats": repeats,
         "model": {"defaults": "transcamp.model.ModelConfig", **model_cfg},
-        "command": "transcamp bench speed " + " ".join(sys.argv[3:]) if sys.argv[1:3] == ["bench", "speed"] else None,
+        "command": ("transcamp bench speed " + " ".join(sys.argv[3:])) if sys.argv[1:3] == ["bench", "speed"]
+        else None,
         "windows": {},
     }
     with tempfile.TemporaryDirectory(prefix="transcamp-speed-") as tmp:
@@ -266,15 +269,15 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
             if progress:
                 print(f"[bench speed] window {n} ...", file=sys.stderr, flush=True)
             row: dict = {}
-            row["backbone"], feats = timed(lambda: pipe.embed(n), repeats, dev, n)
-            row["features"], kps = timed(lambda: pipe.features(n), repeats, dev, n, warmup=False)
-            row["matching"], graph = timed(lambda: pipe.matching(kps), repeats, dev, n, warmup=False)
+            row["backbone"], feats = timed(lambda n=n: pipe.embed(n), repeats, dev, n)
+            row["features"], kps = timed(lambda n=n: pipe.features(n), repeats, dev, n, warmup=False)
+            row["matching"], graph = timed(lambda kps=kps: pipe.matching(kps), repeats, dev, n, warmup=False)
             row["matching"].update(pairs=n * (n - 1) // 2, edges=graph.num_edges)
             graph_ms = row["features"]["ms_per_frame"] + row["matching"]["ms_per_frame"]
             row["graph_construction"] = {"ms_per_frame": graph_ms, "fps": 1000.0 / max(graph_ms, 1e-9)}
             batch = pipe.batch(graph, feats)
             for key in NETWORKS:
-                row[key] = timed(lambda key=key: pipe.network(key, batch), repeats, dev, n)[0]
+                row[key] = timed(lambda key=key, batch=batch: pipe.network(key, batch), repeats, dev, n)[0]
             parts = ("features", "matching", "backbone", "transcamp")
             e2e_ms = sum(row[k]["ms_per_frame"] for k in parts)
             row["end_to_end"] = {"ms_per_frame": e2e_ms, "fps": 1000.0 / max(e2e_ms, 1e-9),
@@ -291,13 +294,15 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
         e2e = r["end_to_end"]["fps"]
         result["targets"] = {
             "window": int(ref),
-            "graph_temporal_overhead": {"value": overhead, "limit": OVERHEAD_LIMIT, "met": bool(overhead <= OVERHEAD_LIMIT),
+            "graph_temporal_overhead": {"value": overhead, "limit": OVERHEAD_LIMIT,
+                                        "met": bool(overhead <= OVERHEAD_LIMIT),
                                         "definition": "TransCamP network time (after the backbone) / backbone time, "
                                                       "per frame"},
             "end_to_end_fps": {"value": e2e, "limit": FPS_TARGET, "met": bool(e2e >= FPS_TARGET),
                                "definition": "features + matching + backbone + TransCamP network, frames/s"},
         }
-        missed = not (result["targets"]["graph_temporal_overhead"]["met"] and result["targets"]["end_to_end_fps"]["met"])
+        targets = result["targets"]
+        missed = not (targets["graph_temporal_overhead"]["met"] and targets["end_to_end_fps"]["met"])
         if profile and missed:
             result["profile"] = profile_window(pipe, int(ref))
     return result
@@ -351,8 +356,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     model_cfg = {"hidden_dim": args.hidden_dim} if args.hidden_dim else {}
-    result = bench(_parse_windows(args.windows), args.repeats, args.device, parse_size(args.size, "--size"), args.backbone,
-                   model_cfg=model_cfg, features=args.features, max_keypoints=args.max_keypoints,
+    result = bench(_parse_windows(args.windows), args.repeats, args.device, parse_size(args.size, "--size"),
+                   args.backbone, model_cfg=model_cfg, features=args.features, max_keypoints=args.max_keypoints,
                    threads=args.threads or None, profile=not args.no_profile)
     from transcamp.metrics import json_safe
 

@@ -4,8 +4,8 @@ Layout: the model in ``ROOT/sparse/0/``, ``ROOT/sparse/`` or ``ROOT/`` and the i
 ``ROOT/images/NAME``. Pose convention: ``images.*`` stores ``QW QX QY QZ TX TY TZ`` as the
 **world-to-camera** rotation (w-first) and translation, ``x_cam = R x_world + t``; the reader
 inverts it to camera-to-world (centre ``-R^T t``). COLMAP cameras use OpenCV axes. K is built
-from the first parameters of the camera model (distortion is ignored). Frame names are ``images/NAME``. Units are the model's
-(arbitrary SfM scale). Unordered: frames sorted by name, every 4th is test.
+from the first parameters of the camera model (distortion is ignored). Frame names are
+``images/NAME``. Units are the model's (arbitrary SfM scale). Unordered: frames sorted by name, every 4th is test.
 
 Also writes models (:func:`write_model`) so that tests and tools can build them.
 """
@@ -298,7 +298,8 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
     for im in sorted(imgs.values(), key=lambda im: im.name):
         line = im.line
         if im.camera_id not in cams:
-            raise TransCampError(f"{common.where(model_file, line)}: image {im.name} uses unknown camera {im.camera_id}")
+            raise TransCampError(f"{common.where(model_file, line)}: image {im.name} uses unknown camera "
+                                 f"{im.camera_id}")
         q, t = common.w2c_quat_to_qt(im.qvec, t_w2c=im.tvec, path=model_file, line=line)
         image = image_dir / im.name
         name = f"images/{im.name}"

@@ -138,20 +138,21 @@ def _torchvision_resnet(name: str, weights: str) -> nn.Module:
 
 
 def build_backbone(name: str = "efficientnet_lite0", weights: str = "imagenet",
-                   freeze: str = "all") -> Backbone:
+                   freeze: str = "all", warn_random: bool = True) -> Backbone:
     """Build a backbone.
 
     ``weights``: ``"imagenet"``, ``"random"`` (warns: only for tests and ablations) or a path to a
     state dict. ``freeze``: ``"all"`` (no gradients), ``"partial"`` (only the last stage trains:
     ResNet ``layer4``, Lite0 last block + head) or ``"none"`` (fine-tune everything).
-    The classifier layer never trains (its output is not used).
+    The classifier layer never trains (its output is not used). ``warn_random=False`` silences
+    the random-weights warning, for a model whose weights a checkpoint restores next.
     """
     if name not in BACKBONES:
         raise TransCampError(f"unknown backbone {name!r}: choose one of {', '.join(BACKBONES)}")
     if freeze not in FREEZE_MODES:
         raise TransCampError(f"unknown freeze mode {freeze!r}: choose one of {', '.join(FREEZE_MODES)}")
     weights = str(weights)
-    if weights == "random":
+    if weights == "random" and warn_random:
         msg = (f"backbone {name} uses RANDOM weights: features carry no ImageNet knowledge; "
                "use this only for tests or ablations")
         warnings.warn(msg, stacklevel=2)

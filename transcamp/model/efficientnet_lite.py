@@ -78,10 +78,9 @@ class EfficientNetLite0(nn.Module):
     output of the stride-16 stage (the resolution used to sample keypoint features).
     """
 
-    fmap_block: int = 10  # last block of the 112-channel stage (stride 16)
-
     def __init__(self, num_classes: int = 1000, dropout: float = 0.2):
         super().__init__()
+        self.fmap_block = 10  # last block of the 112-channel stage (stride 16); an attribute TorchScript sees
         self._conv_stem = nn.Conv2d(3, 32, 3, 2, padding=1, bias=False)
         self._bn0 = _bn(32)
         blocks: List[nn.Module] = []

@@ -17,7 +17,6 @@ implied by its absolute predictions and its attention the identity.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass, fields
 from typing import Dict, Optional, Tuple
 
@@ -128,9 +127,7 @@ class TransCamP(nn.Module):
             if load_backbone_weights:
                 self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights, cfg.freeze)
             else:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    self.backbone = build_backbone(cfg.backbone, "random", cfg.freeze)
+                self.backbone = build_backbone(cfg.backbone, "random", cfg.freeze, warn_random=False)
         fmap_dim = self.backbone.fmap_dim if (self.backbone is not None and cfg.use_fmap) else 0
         self.use_corr = cfg.use_corr and layers["mpnn"] > 0
         self.corr_dim = D // 4 if self.use_corr else 0
@@ -154,13 +151,27 @@ class TransCamP(nn.Module):
         self.rel_head = None if self.is_posenet else RelativePoseHead(D, edge_mode)
 
     # ------------------------------------------------------------------ inputs
-    def image_features(self, images: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """``images [B,N,3,H,W] -> (features [B,N,C], fmap [B,N,C',h,w])`` through the backbone."""
+    def image_features(self, images: torch.Tensor,
+                       node_mask: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``images [B,N,3,H,W] -> (features [B,N,C], fmap [B,N,C',h,w])`` through the backbone.
+
+        Only real nodes (``node_mask``) go through the backbone: padding costs nothing and never
+        enters BatchNorm statistics; padded nodes get zero features.
+        """
         backbone = self.backbone
         if backbone is None:
             raise RuntimeError("this model has no backbone (backbone: none): pass batch['features']")
         B, N = images.shape[0], images.shape[1]
-        pooled, fmap = backbone(images.flatten(0, 1))
+        flat = images.flatten(0, 1)
+        if node_mask is None:
+            pooled, fmap = backbone(flat)
+        else:
+            real = node_mask.flatten()
+            p_real, f_real = backbone(flat[real])
+            pooled = p_real.new_zeros((B * N,) + tuple(p_real.shape[1:])).index_copy(
+                0, real.nonzero().flatten(), p_real)
+            fmap = f_real.new_zeros((B * N,) + tuple(f_real.shape[1:])).index_copy(
+                0, real.nonzero().flatten(), f_real)
         return pooled.reshape(B, N, -1), fmap.reshape(B, N, fmap.shape[1], fmap.shape[2], fmap.shape[3])
 
     def forward(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
@@ -168,7 +179,7 @@ class TransCamP(nn.Module):
         if "features" in batch:
             x = batch["features"]
         else:
-            x, fmap = self.image_features(batch["images"])
+            x, fmap = self.image_features(batch["images"], batch["node_mask"])
         node_mask = batch["node_mask"]
         B, N = x.shape[0], x.shape[1]
         keep = node_mask.unsqueeze(-1).to(x.dtype)
@@ -242,9 +253,13 @@ def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return v + 2.0 * w * uv + 2.0 * torch.cross(u, uv, dim=-1)
 
 
-def build_model(variant: str = "transcamp", cfg: Optional[ModelConfig] = None, **overrides) -> TransCamP:
-    """``TransCamP`` of a variant: ``build_model("graph", hidden_dim=128)`` or ``build_model(v, cfg)``."""
+def build_model(variant: str = "transcamp", cfg: Optional[ModelConfig] = None, load_backbone_weights: bool = True,
+                **overrides) -> TransCamP:
+    """``TransCamP`` of a variant: ``build_model("graph", hidden_dim=128)`` or ``build_model(v, cfg)``.
+
+    ``load_backbone_weights=False`` skips reading pretrained backbone weights (a checkpoint
+    restores them)."""
     base = cfg.to_dict() if cfg is not None else {}
     base.update(overrides)
     base["variant"] = variant
-    return TransCamP(ModelConfig.from_dict(base))
+    return TransCamP(ModelConfig.from_dict(base), load_backbone_weights=load_backbone_weights)

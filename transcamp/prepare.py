@@ -386,26 +386,16 @@ class GraphCache:
             for n in p:
                 if n not in by_name:
                     raise TransCampError(f"prepare: pair {p} names a frame that is not in the frame list")
-        with tqdm(
-            total=len(todo_f),
-            desc="features",
-            unit="img",
-            disable=not progress or not todo_f,
-            file=sys.stderr,
-        ) as bar:
+        with tqdm(total=len(todo_f), desc="features", unit="img", disable=not progress or not todo_f,
+                  file=sys.stderr) as bar:
             for f in todo_f:
                 self._compute_features(f)
                 bar.update()
                 if callback:
                     callback("features", f.name)
         todo_p = [p for p in pairs if not self.has_pair(*p)]
-        with tqdm(
-            total=len(todo_p),
-            desc="matches",
-            unit="pair",
-            disable=not progress or not todo_p,
-            file=sys.stderr,
-        ) as bar:
+        with tqdm(total=len(todo_p), desc="matches", unit="pair", disable=not progress or not todo_p,
+                  file=sys.stderr) as bar:
             for a, b in todo_p:
                 self._compute_pair(by_name[a], by_name[b])
                 self._pairs.pop(canonical(a, b), None)

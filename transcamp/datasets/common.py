@@ -116,6 +116,28 @@ def check_image(path: Path, skip_unreadable: bool, skipped: list[str], name: str
     return False
 
 
+def first_existing(candidates: list[Path]) -> Path:
+    """The first candidate that exists, else the first one (reported as missing when checked)."""
+    return next((c for c in candidates if c.exists()), candidates[0])
+
+
+def read_matrix_pose(pose_path: Path, image: Path, name: str, skip_unreadable: bool, skipped: list[str],
+                     dropped: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(q, t)`` of a 4x4 camera-to-world pose file (7Scenes, ScanNet) whose image is ``image``.
+
+    None when the frame is left out: a non-finite pose is recorded in ``dropped``, an unreadable
+    image in ``skipped`` (or raises, see :func:`check_image`).
+    """
+    try:
+        q, t = c2w_to_qt(read_matrix(pose_path, 4, 4), pose_path)
+    except NonFinitePose:
+        dropped.append(name)
+        return None
+    if not check_image(image, skip_unreadable, skipped, name, context=str(pose_path)):
+        return None
+    return q, t
+
+
 def warn_left_out(what: str, names: list[str], root: Path) -> None:
     """One counted warning for the frames/images a reader left out."""
     if names:

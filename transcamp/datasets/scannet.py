@@ -32,16 +32,12 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
     dropped: list[str] = []
     for pose_path in common.sorted_numeric(list((folder / "pose").glob("*.txt"))):
         stem = pose_path.stem
-        image = next((folder / "color" / f"{stem}{ext}" for ext in (".jpg", ".png")
-                      if (folder / "color" / f"{stem}{ext}").exists()), folder / "color" / f"{stem}.jpg")
+        image = common.first_existing([folder / "color" / f"{stem}{ext}" for ext in (".jpg", ".png")])
         name = f"color/{image.name}"
-        try:
-            q, t = common.c2w_to_qt(common.read_matrix(pose_path, 4, 4), pose_path)
-        except common.NonFinitePose:
-            dropped.append(name)
+        pose = common.read_matrix_pose(pose_path, image, name, skip_unreadable, skipped, dropped)
+        if pose is None:
             continue
-        if not common.check_image(image, skip_unreadable, skipped, name, context=str(pose_path)):
-            continue
+        q, t = pose
         index = int(stem) if stem.isdigit() else len(frames)
         frames.append(Frame(name=name, image=image, q=q, t=t, sequence=scene or folder.name, index=index,
                             split="", K=None if K is None else K.copy()))

@@ -71,16 +71,12 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
             if not m:
                 continue
             stem = pose_path.name[: -len(".pose.txt")]
-            image = next((folder / seq / f"{stem}.color{ext}" for ext in (".png", ".jpg")
-                          if (folder / seq / f"{stem}.color{ext}").exists()), folder / seq / f"{stem}.color.png")
+            image = common.first_existing([folder / seq / f"{stem}.color{ext}" for ext in (".png", ".jpg")])
             name = f"{seq}/{image.name}"
-            try:
-                q, t = common.c2w_to_qt(common.read_matrix(pose_path, 4, 4), pose_path)
-            except common.NonFinitePose:
-                dropped.append(name)
+            pose = common.read_matrix_pose(pose_path, image, name, skip_unreadable, skipped, dropped)
+            if pose is None:
                 continue
-            if not common.check_image(image, skip_unreadable, skipped, name, context=str(pose_path)):
-                continue
+            q, t = pose
             frames.append(Frame(name=name, image=image, q=q, t=t, sequence=seq, index=int(m.group(1)),
                                 split=split_of[seq], K=K.copy()))
     common.warn_left_out("frames dropped for non-finite poses", dropped, folder)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from transcamp import prepare as prep
 from transcamp.errors import TransCampError
@@ -194,3 +195,49 @@ def test_cli_prepare_prints_statistics(frames, tmp_path, monkeypatch, capsys):
     assert "edges per node" in out and "m_ij on edges" in out and "per pair" in out
     assert calls == {"fmt": "kitti", "root": Path("R"), "scene": None, "split_every": 5}
     assert GraphCache(tmp_path).graph([f.name for f in frames[:2]]).num_edges == 1
+
+
+def test_two_view_errors_against_known_poses():
+    from transcamp.poses import axis_angle_to_quat
+
+    @dataclass
+    class Posed:
+        q: np.ndarray
+        t: np.ndarray
+
+    from transcamp.poses import quat_multiply
+
+    def turn(axis, deg):
+        return np.asarray(axis_angle_to_quat(torch.tensor(axis, dtype=torch.float64), torch.tensor(np.radians(deg))))
+
+    qa = turn([0.0, 1.0, 0.0], 17.0)
+    # b: 2 units ahead along a's optical axis, turned 10 degrees about a's y axis: T_ab = (turn(y, 10), (0, 0, 2))
+    a = Posed(qa, np.array([1.0, 2.0, 3.0]))
+    b = Posed(np.asarray(quat_multiply(qa, turn([0, 1, 0], 10.0))), a.t + 2.0 * _rotate(qa, [0, 0, 1.0]))
+    exact = np.concatenate([turn([0, 1, 0], 10.0), [0, 0, 1.0]])
+    assert np.allclose(prep.two_view_errors(exact, a, b), (0.0, 0.0), atol=1e-6)
+    inverted = np.concatenate([turn([0, 1, 0], -10.0), [0, 0, -1.0]])  # T_ba instead of T_ab
+    assert np.allclose(prep.two_view_errors(inverted, a, b), (20.0, 180.0), atol=1e-5)
+    tilted = np.concatenate([quat_multiply(turn([0, 1, 0], 10.0), turn([1, 0, 0], 2.0)),
+                             [0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))]])
+    assert np.allclose(prep.two_view_errors(tilted, a, b), (2.0, 5.0), atol=1e-5)
+    assert prep.two_view_errors(exact, a, Posed(None, None)) is None
+
+
+def _rotate(q, v):
+    from transcamp.poses import quat_to_matrix
+
+    return np.asarray(quat_to_matrix(torch.tensor(q))) @ np.asarray(v)
+
+
+def test_stats_compare_two_view_poses_with_the_dataset(shared_data, tmp_path):
+    """On real KITTI frames the essential-matrix rotations agree with the GPS/INS poses to a
+    fraction of a degree (and the statistics say so)."""
+    from transcamp.datasets import load_dataset
+
+    frames = load_dataset("kitti", shared_data / "kitti_seq1").frames[:6]
+    cache = prepare_frames(frames, tmp_path, SETTINGS, pairs="temporal", k=1, progress=False)
+    tv = cache.summary["two_view_vs_ground_truth"]
+    assert tv["edges"] == 5
+    assert tv["rotation_error_deg"]["q50"] < 0.5 and tv["direction_error_deg"]["q50"] < 5
+    assert "two-view pose vs ground truth, 5 edges" in prep.format_stats(cache.summary)

@@ -426,8 +426,9 @@ class GraphCache:
     def stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
         """Graph statistics over ``pairs``: degrees, m_ij and inliers of edges, times."""
         names = [f.name for f in frames]
+        by_name = {f.name: f for f in frames}
         degree = dict.fromkeys(names, 0)
-        scores, inliers, pair_sec, all_scores = [], [], [], []
+        scores, inliers, pair_sec, all_scores, rot_err, dir_err = [], [], [], [], [], []
         for a, b in pairs:
             r = self._read_pair(a, b)
             if r is None:
@@ -440,6 +441,10 @@ class GraphCache:
                 degree[b] += 1
                 scores.append(m.score)
                 inliers.append(m.num_inliers)
+                errors = two_view_errors(m.rel_init, by_name[a], by_name[b]) if m.rel_init is not None else None
+                if errors is not None:
+                    rot_err.append(errors[0])
+                    dir_err.append(errors[1])
         img_sec, nkp = [], []
         for n in names:
             if self.has_features(n):
@@ -460,11 +465,38 @@ class GraphCache:
             "m_ij_edges": _quantiles(scores),
             "inliers_per_edge": _quantiles(inliers),
             "keypoints_per_image": _quantiles(nkp),
+            "two_view_vs_ground_truth": {"edges": len(rot_err), "rotation_error_deg": _quantiles(rot_err),
+                                         "direction_error_deg": _quantiles(dir_err)},
             "seconds_per_image": float(np.mean(img_sec)) if img_sec else None,
             "seconds_per_pair": float(np.mean(pair_sec)) if pair_sec else None,
             "seconds_total": float(np.sum(img_sec) + np.sum(pair_sec)),
             "last_run": self.last_run,
         }
+
+
+def two_view_errors(rel_init: np.ndarray, fa, fb) -> tuple[float, float] | None:
+    """(rotation error, translation direction error) in degrees of an edge's two-view pose
+    ``T_ab = T_a^-1 T_b`` against the frames' ground-truth poses; None without finite poses.
+
+    A check of the view graph: how well the essential-matrix poses that start the edges
+    (``graph.two_view``) agree with the dataset's poses.
+    """
+    import torch
+
+    from transcamp.poses import quat_angle, relative_qt
+
+    poses = [getattr(f, key, None) for f in (fa, fb) for key in ("q", "t")]
+    poses = [np.asarray(p, dtype=np.float64) if p is not None else None for p in poses]
+    if any(p is None or not np.isfinite(p).all() for p in poses):
+        return None
+    q_gt, t_gt = (np.asarray(x) for x in relative_qt(*(torch.from_numpy(p) for p in poses)))
+    rot = float(np.degrees(quat_angle(q_gt, rel_init[:4].astype(np.float64))))
+    t_est = rel_init[4:7].astype(np.float64)
+    norms = np.linalg.norm(t_gt) * np.linalg.norm(t_est)
+    if norms < 1e-12:
+        return rot, float("nan")
+    cos = float(np.clip(t_gt @ t_est / norms, -1.0, 1.0))
+    return rot, float(np.degrees(np.arccos(cos)))
 
 
 def prepare_frames(
@@ -519,6 +551,9 @@ def format_stats(st: dict) -> str:
         f"edges per node: {q(st['edges_per_node'])}",
         f"m_ij on edges:  {q(st['m_ij_edges'])}",
         f"inliers/edge:   {q(st['inliers_per_edge'])}",
+        *([f"two-view pose vs ground truth, {tv['edges']} edges: rotation error [deg] "
+           f"{q(tv['rotation_error_deg'])}; translation direction error [deg] {q(tv['direction_error_deg'])}"]
+          if (tv := st.get("two_view_vs_ground_truth")) and tv["edges"] else []),
         f"time per image {1000 * si:.1f} ms, per pair {1000 * sp:.1f} ms"
         if si and sp is not None
         else f"time per image {si}, per pair {sp}",

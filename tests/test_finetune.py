@@ -50,6 +50,17 @@ def test_partial_trains_only_the_last_stage(runs):
     assert not _changed(model, "body._blocks.0.") and not _changed(model, "body._conv_stem.")
 
 
+def test_batchnorm_keeps_imagenet_statistics_unless_asked(runs, synth_scene, tmp_path):
+    ref = dict(build_backbone("efficientnet_lite0", "imagenet", "all").named_buffers())
+    own = dict(runs[2]["none"].model.backbone.named_buffers())
+    assert torch.equal(own["body._bn1.running_mean"], ref["body._bn1.running_mean"])
+    res = T.train(_cfg(synth_scene, runs[1], "partial", "backbone.train_bn=true", "train.steps=1"), tmp_path / "bn",
+                  progress=False)
+    moved = dict(res.model.backbone.named_buffers())
+    assert not torch.equal(moved["body._bn1.running_mean"], ref["body._bn1.running_mean"])
+    assert torch.equal(moved["body._bn0.running_mean"], ref["body._bn0.running_mean"])  # a frozen stage
+
+
 def test_none_trains_the_whole_backbone_but_not_the_classifier(runs):
     model = runs[2]["none"].model
     assert _changed(model, "body._conv_stem.") and _changed(model, "body._blocks.0.")
@@ -163,6 +174,7 @@ def test_export_of_a_fine_tuned_run_needs_and_uses_its_backbone(runs, tmp_path):
 @pytest.mark.parametrize("override, words", [
     ("backbone.freeze=some", "backbone.freeze"),
     ("backbone.lr_scale=0", "backbone.lr_scale"),
+    ("backbone.train_bn=3", "backbone.train_bn"),
 ])
 def test_bad_fine_tuning_settings(override, words):
     with pytest.raises(TransCampError, match=words):

@@ -85,7 +85,11 @@ def test_freeze_modes(freeze):
     else:
         assert "_conv_stem" in trainable and "_fc" not in trainable
     bb.train()
-    assert bb.body._bn0.training == (freeze == "none")
+    assert not bb.body._bn0.training and not bb.body._bn1.training  # ImageNet statistics kept by default
+    assert bb.body._conv_head.training == (freeze != "all")
+    with pytest.warns(UserWarning):
+        tuned = build_backbone("efficientnet_lite0", "random", freeze, train_bn=True).train()
+    assert tuned.body._bn0.training == (freeze == "none") and tuned.body._bn1.training == (freeze != "all")
 
 
 def test_resnet_local_weights_file_and_errors(tmp_path):

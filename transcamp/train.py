@@ -55,6 +55,7 @@ DEFAULTS: dict[str, Any] = {
         "augment_copies": 0,
         "freeze": "all",
         "lr_scale": 1.0,
+        "train_bn": False,
     },
     "graph": {
         "window": 8,
@@ -291,6 +292,7 @@ def validate_config(cfg: dict, where: str = "config") -> None:
     need(cfg["backbone"]["freeze"] in FREEZE_MODES, "backbone.freeze",
          f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")
     number("backbone.lr_scale", cfg["backbone"]["lr_scale"], positive=True)
+    need(isinstance(cfg["backbone"]["train_bn"], bool), "backbone.train_bn", "expected true or false")
     need(cfg["backbone"]["augment_copies"] >= 0, "backbone.augment_copies", "must be >= 0")
     need(cfg["train"]["device"] in ("auto", "cpu", "cuda") or str(cfg["train"]["device"]).startswith("cuda:"),
          "train.device", f"expected auto, cpu or cuda, got {cfg['train']['device']!r}")
@@ -525,7 +527,7 @@ def batch_from_items(parts: list[Part], items) -> tuple[dict, list[list[str]]]:
 
 # --------------------------------------------------------------------------- model, loss, optimiser
 
-_BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "feature_dim")
+_BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "train_bn", "feature_dim")
 
 
 def model_config(cfg: dict) -> dict:
@@ -549,7 +551,8 @@ def build_network(variant: str, mc: dict, feature_dim: int, backbone: dict | Non
 
     if backbone is not None and backbone.get("freeze", "all") != "all":
         kwargs = dict(backbone=backbone["name"], backbone_weights=str(backbone["weights"]),
-                      freeze=backbone["freeze"], load_backbone_weights=load_weights)
+                      freeze=backbone["freeze"], train_bn=bool(backbone.get("train_bn", False)),
+                      load_backbone_weights=load_weights)
     else:
         kwargs = dict(backbone="none", feature_dim=int(feature_dim))
     try:

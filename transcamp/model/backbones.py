@@ -93,12 +93,15 @@ class _ResNetBody(nn.Module):
 class Backbone(nn.Module):
     """A CNN feature extractor: ``images [M,3,H,W] -> (pooled [M,C], fmap [M,C',h,w])``.
 
-    Frozen parts stay in eval mode (BatchNorm statistics fixed) even when the model trains.
+    Frozen parts stay in eval mode even when the model trains. Unless ``train_bn``, every
+    BatchNorm layer also keeps its ImageNet running statistics (its scale and shift still train):
+    the windows of one scene make small, highly correlated batches whose statistics would
+    replace ImageNet's and make each feature depend on the rest of its batch.
     Attributes: ``name``, ``out_dim`` (C), ``fmap_dim`` (C'), ``mean``/``std`` (input stats).
     """
 
     def __init__(self, name: str, body: nn.Module, out_dim: int, fmap_dim: int,
-                 frozen: List[str]):
+                 frozen: List[str], train_bn: bool = False):
         super().__init__()
         self.name = name
         self.body = body
@@ -106,11 +109,12 @@ class Backbone(nn.Module):
         self.fmap_dim = fmap_dim
         self.mean, self.std = backbone_stats(name)
         self.frozen = frozen
+        self.train_bn = train_bn
 
     def train(self, mode: bool = True) -> "Backbone":
         super().train(mode)
         for name, module in self.body.named_modules():
-            if name in self.frozen:
+            if name in self.frozen or (not self.train_bn and isinstance(module, nn.modules.batchnorm._BatchNorm)):
                 module.eval()
         return self
 
@@ -138,13 +142,15 @@ def _torchvision_resnet(name: str, weights: str) -> nn.Module:
 
 
 def build_backbone(name: str = "efficientnet_lite0", weights: str = "imagenet",
-                   freeze: str = "all", warn_random: bool = True) -> Backbone:
+                   freeze: str = "all", warn_random: bool = True, train_bn: bool = False) -> Backbone:
     """Build a backbone.
 
     ``weights``: ``"imagenet"``, ``"random"`` (warns: only for tests and ablations) or a path to a
     state dict. ``freeze``: ``"all"`` (no gradients), ``"partial"`` (only the last stage trains:
     ResNet ``layer4``, Lite0 last block + head) or ``"none"`` (fine-tune everything).
-    The classifier layer never trains (its output is not used). ``warn_random=False`` silences
+    The classifier layer never trains (its output is not used). ``train_bn``: BatchNorm layers of
+    the trained stages update their running statistics (default: kept, see :class:`Backbone`).
+    ``warn_random=False`` silences
     the random-weights warning, for a model whose weights a checkpoint restores next.
     """
     if name not in BACKBONES:
@@ -188,6 +194,6 @@ def build_backbone(name: str = "efficientnet_lite0", weights: str = "imagenet",
     for n in frozen + classifier:
         for p in modules[n].parameters():
             p.requires_grad_(False)
-    backbone = Backbone(name, body, out_dim, fmap_dim, frozen)
+    backbone = Backbone(name, body, out_dim, fmap_dim, frozen, train_bn)
     backbone.train(False)
     return backbone

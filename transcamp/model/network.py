@@ -41,6 +41,7 @@ class ModelConfig:
     backbone: str = "efficientnet_lite0"   # or resnet18/34/50, or "none" (features only)
     backbone_weights: str = "imagenet"     # "imagenet" | "random" | path
     freeze: str = "all"                    # "all" | "partial" | "none"
+    train_bn: bool = False                 # fine-tuning: BatchNorm statistics update (default: ImageNet's kept)
     feature_dim: int = 0                   # 0: the backbone's pooled dim (required if backbone=none)
     hidden_dim: int = 256
     heads: int = 4
@@ -125,9 +126,10 @@ class TransCamP(nn.Module):
         self.backbone = None
         if cfg.backbone != "none":
             if load_backbone_weights:
-                self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights, cfg.freeze)
+                self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights, cfg.freeze, train_bn=cfg.train_bn)
             else:
-                self.backbone = build_backbone(cfg.backbone, "random", cfg.freeze, warn_random=False)
+                self.backbone = build_backbone(cfg.backbone, "random", cfg.freeze, warn_random=False,
+                                               train_bn=cfg.train_bn)
         fmap_dim = self.backbone.fmap_dim if (self.backbone is not None and cfg.use_fmap) else 0
         self.use_corr = cfg.use_corr and layers["mpnn"] > 0
         self.corr_dim = D // 4 if self.use_corr else 0

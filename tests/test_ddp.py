@@ -32,25 +32,29 @@ def _worker(rank: int, world: int, port: int, overrides: list[str], run_dir: str
     dist.destroy_process_group()
 
 
-def test_ddp_two_cpu_processes(synth_scene, tmp_path):
+@pytest.mark.parametrize("steps, extra", [(6, ()), (2, ("backbone.freeze=partial",))], ids=["frozen", "fine-tuned"])
+def test_ddp_two_cpu_processes(synth_scene, tmp_path, steps, extra):
+    """Both ranks end with the same weights (with a fine-tuned backbone too: its gradients are
+    synchronised like the rest)."""
     from transcamp import train as T
 
-    overrides = tiny_overrides(synth_scene, synth_scene.parent / "train-cache")
+    overrides = tiny_overrides(synth_scene, synth_scene.parent / "train-cache", *extra, steps=steps)
     cfg = T.load_config("synth", overrides)
     T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False)  # warm the caches once
     run_dir = tmp_path / "ddp"
     mp.spawn(_worker, args=(2, _free_port(), overrides, str(run_dir), str(tmp_path)), nprocs=2, join=True)
     a = torch.load(tmp_path / "rank0.pt", weights_only=False)
     b = torch.load(tmp_path / "rank1.pt", weights_only=False)
-    assert a["step"] == b["step"] == 6
+    assert a["step"] == b["step"] == steps
     for k in a["state"]:
         assert torch.equal(a["state"][k], b["state"][k]), k
+    assert any(k.startswith("backbone.") for k in a["state"]) == bool(extra)
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert ckpt["step"] == 6
+    assert ckpt["step"] == steps
     for k, v in ckpt["model"].items():
         assert torch.equal(v, a["state"][k])
     rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4, 5, 6]  # rank 0 alone writes
+    assert [r["step"] for r in rows if "loss" in r] == list(range(1, steps + 1))  # rank 0 alone writes
 
 
 @pytest.mark.slow

@@ -72,6 +72,17 @@ def test_eval_agrees_with_training_validation(run_dir, tmp_path):
     assert result.q.shape == (24, 4) and np.allclose(np.linalg.norm(result.q, axis=1), 1)
 
 
+def test_eval_skip_changes_the_windows(run_dir, tmp_path, capsys):
+    """``--skip S``: test windows take every S-th frame instead of the run's graph.skip (1 here)."""
+    one = evaluate_run(run_dir, out_dir=tmp_path / "s1", device="cpu", graph_plot=False, progress=False)
+    two = evaluate_run(run_dir, out_dir=tmp_path / "s2", device="cpu", graph_plot=False, progress=False, skip=2)
+    assert one.summary["skip"] == 1 and two.summary["skip"] == 2 and two.names == one.names
+    assert not np.allclose(one.t, two.t)  # other windows, other graphs, other poses
+    assert "frames with skip 2;" in (tmp_path / "s2" / "predictions.txt").read_text().splitlines()[0]
+    assert cli.main(["eval", "--run", str(run_dir), "--skip", "0", "--quiet"]) == 2
+    assert "--skip" in capsys.readouterr().err
+
+
 def test_eval_train_split_and_posenet(tmp_path_factory, synth_scene, tmp_path):
     run = tiny_run(tmp_path_factory, synth_scene, "posenet")
     result = evaluate_run(run, split="train", out_dir=tmp_path / "p", device="cpu", progress=False)

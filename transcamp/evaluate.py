@@ -178,25 +178,34 @@ def _pick_window(extras: dict, requested: int | None) -> int | None:
 def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path | None = None, device: str = "auto",
                  cache_dir: str | Path | None = None, thresholds=None, graph_plot: bool = True,
                  graph_window: int | None = None, data_index: int = 0, progress: bool = True,
-                 label: str | None = None) -> EvalResult:
-    """Predict and score ``split`` of the run's dataset; write the files listed in the module doc."""
+                 label: str | None = None, skip: int | None = None) -> EvalResult:
+    """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
+
+    ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
+    Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
+    ``skip=1`` sees training and test windows whose frames are k capture frames apart.
+    """
     from transcamp.inference import load_run
     from transcamp.metrics import DEFAULT_THRESHOLDS, json_safe, score_tables
     from transcamp.plots import plot_cdf, plot_trajectory
     from transcamp.posefile import read_poses, write_poses
 
+    if skip is not None and int(skip) < 1:
+        raise TransCampError(f"--skip must be >= 1, got {skip}")
     device = resolve_device(device)
     run_dir = Path(run_dir)
     run = load_run(run_dir, device)
+    skip = run.skip if skip is None else int(skip)
     ds, normalizer = load_run_dataset(run, data_index)
     frames = ds.split(split)
-    q, t, extras = run.predict(frames, device, cache_dir, progress, normalizer)
+    q, t, extras = run.predict(frames, device, cache_dir, progress, normalizer, skip=skip)
     out = Path(out_dir) if out_dir is not None else run_dir / f"eval-{split}"
     out.mkdir(parents=True, exist_ok=True)
     names = [f.name for f in frames]
     units = ds.units
     header = (f"transcamp eval: run {run_dir} (variant {run.variant}, step {run.step}), split {split} of "
-              f"{ds.format} {ds.root}; translation in {units}")
+              f"{ds.format} {ds.root}, windows of {run.window_size} frames with skip {skip}; "
+              f"translation in {units}")
     pred_path = write_poses(out / "predictions.txt", names, q, t, comment=header)
     q_gt = np.stack([f.q for f in frames])
     t_gt = np.stack([f.t for f in frames])
@@ -206,7 +215,7 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
                                  thresholds or DEFAULT_THRESHOLDS, units=units)
     has_graph = _has_graph_layers(run.model)
     summary.update(pred=str(pred_path), gt=str(gt_path), run=str(run_dir), variant=run.variant, step=run.step,
-                   split=split, graph=graph_statistics(extras, has_graph))
+                   split=split, skip=skip, graph=graph_statistics(extras, has_graph))
     (out / "metrics.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     te = np.array([r["translation_error"] for r in rows])
     re_deg = np.array([r["rotation_error_deg"] for r in rows])
@@ -260,6 +269,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="which dataset of a multi-dataset run (index into data:, default 0)")
     parser.add_argument("--thresholds", default=DEFAULT_THRESHOLDS_SPEC,
                         help=f"recall levels 'T,Rdeg' separated by ';' (default: {DEFAULT_THRESHOLDS_SPEC})")
+    parser.add_argument("--skip", type=int, default=None, metavar="S",
+                        help="windows take every S-th frame of the split (default: the run's graph.skip); "
+                             "e.g. 1 for a run trained with graph.skip=k-1 under an every-k-th test protocol")
     parser.add_argument("--graph-window", type=int, default=None, metavar="K",
                         help="window drawn in graph.png (default: the one with the most edges)")
     parser.add_argument("--no-graph-plot", action="store_true", help="do not write graph.png")
@@ -271,7 +283,8 @@ def run(args: argparse.Namespace) -> int:
 
     result = evaluate_run(args.run, args.split, args.out, args.device, args.cache,
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
-                          graph_window=args.graph_window, data_index=args.data, progress=not args.quiet)
+                          graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
+                          skip=args.skip)
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

@@ -265,16 +265,18 @@ class Run:
         return prepare_graph_cache(frames, self.cache_dir(cache_dir), self.config["graph"], progress=progress)
 
     def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
-                progress: bool = True, normalizer=None) -> tuple[np.ndarray, np.ndarray, dict]:
+                progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
         """Embeddings + graph (from the run's caches) + :func:`predict_frames` in one call.
 
-        ``normalizer`` overrides the run's own (e.g. for another dataset of a multi-dataset run).
+        ``normalizer`` overrides the run's own (e.g. for another dataset of a multi-dataset run);
+        ``skip`` the run's ``graph.skip`` (windows take every skip-th frame of ``frames``).
         """
         emb = self.embeddings(frames, device, cache_dir, progress)
         graph = self.graph_cache(frames, cache_dir, progress)
         model = self.model.to(device) if isinstance(self.model, torch.nn.Module) else self.model
         return predict_frames(model, frames, graph, emb, normalizer if normalizer is not None else self.normalizer,
-                              self.window_size, self.skip, device, progress=progress, unordered=self.unordered,
+                              self.window_size, self.skip if skip is None else int(skip), device, progress=progress,
+                              unordered=self.unordered,
                               images=self.image_source())
 
 

@@ -3,9 +3,9 @@
 For each capture (``fox``, ``kitti_seq1``; ``synth`` for a scene rendered by ``transcamp synth``)
 with its benchmark protocol, the graph cache and the frozen-backbone embeddings are prepared once
 (``train.load_parts``), then every variant and seed is trained with the same config and budget
-(``train.train``) and scored on the test frames: by ``evaluate.evaluate_run`` (``transcamp eval``),
-or, with ``--test-skip S``, by :func:`evaluate_test_skip` (test windows taking every S-th test
-frame, whatever ``graph.skip`` training used). Writes ``OUT/results.json``, ``OUT/results.md``
+(``train.train``) and scored on the test frames by ``evaluate.evaluate_run`` (``transcamp eval``;
+with ``--test-skip S`` its ``--skip S``: test windows take every S-th test frame, whatever
+``graph.skip`` training used). Writes ``OUT/results.json``, ``OUT/results.md``
 (one table per capture; with several seeds each figure is the mean over seeds, ± their standard
 deviation) and ``OUT/<capture>_cdf.png`` (all variants, errors of all seeds pooled); each run
 lives in ``OUT/<capture>/<variant>-seed<S>`` (``retrieval``: one run, it has no seed).
@@ -193,58 +193,6 @@ def _check_same(stored: dict, cfg: dict, run_dir: Path) -> None:
         )
 
 
-def evaluate_test_skip(run_dir: Path, test_skip: int, thresholds, device: str, progress: bool) -> dict:
-    """Score the test split with windows taking every ``test_skip``-th test frame.
-
-    ``transcamp eval`` tiles the test frames with the run's own ``graph.skip``; with the
-    every-k-th protocol a run trained with ``graph.skip = k - 1`` sees windows whose frames are k
-    capture frames apart, as test windows with skip 1 are. Writes ``predictions.txt``,
-    ``ground_truth.txt`` and ``metrics.json`` to ``RUN/eval-test``; returns the summary plus
-    ``names`` and the per-frame errors.
-    """
-    import torch
-
-    from transcamp.evaluate import load_run_dataset, resolve_device
-    from transcamp.inference import load_run, predict_frames
-    from transcamp.metrics import json_safe, score_tables
-    from transcamp.posefile import read_poses, write_poses
-    from transcamp.train import embed
-
-    device = resolve_device(device)
-    run = load_run(run_dir, device)
-    ds, normalizer = load_run_dataset(run)
-    frames = ds.split("test")
-    cache_root = run.cache_dir()
-    emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
-    graph = run.graph_cache(frames, cache_root, progress=progress) if run.uses_graph else None
-    model = run.model.to(device) if isinstance(run.model, torch.nn.Module) else run.model
-    q, t, _ = predict_frames(model, frames, graph, emb, normalizer, run.window_size, test_skip, device,
-                             images=run.image_source())
-    out = run_dir / "eval-test"
-    out.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in frames]
-    pred = write_poses(
-        out / "predictions.txt",
-        names,
-        q,
-        t,
-        comment=f"{run.variant}, test windows of "
-        f"{run.window_size} frames taking every {test_skip}-th test frame; {ds.units}",
-    )
-    gt = write_poses(
-        out / "ground_truth.txt", names, np.stack([f.q for f in frames]), np.stack([f.t for f in frames])
-    )
-    summary, rows = score_tables(read_poses(pred), read_poses(gt), thresholds, units=ds.units)
-    summary.update(variant=run.variant, step=run.step, test_skip=test_skip)
-    (out / "metrics.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
-    return {
-        **summary,
-        "names": names,
-        "translation_errors": [r["translation_error"] for r in rows],
-        "rotation_errors_deg": [r["rotation_error_deg"] for r in rows],
-    }
-
-
 def bench_run(
     cfg: dict,
     run_dir: Path,
@@ -256,8 +204,7 @@ def bench_run(
 ) -> tuple[dict, bool]:
     """Train (or resume) and evaluate one run; returns its record and whether it was reused.
 
-    ``test_skip`` None evaluates with ``transcamp eval`` (the run's own skip); a number uses
-    :func:`evaluate_test_skip`.
+    ``test_skip``: the skip of the test windows (``transcamp eval --skip``); None: the run's own.
     """
     from transcamp import train as T
     from transcamp.evaluate import evaluate_run
@@ -280,20 +227,10 @@ def bench_run(
         step = T.train(cfg, run_dir, resume=resume, progress=progress).step
         train_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    if test_skip is None:
-        ev = evaluate_run(
-            run_dir,
-            "test",
-            out_dir=run_dir / "eval-test",
-            device=device,
-            thresholds=thresholds,
-            progress=progress,
-        )
-        summary, names = ev.summary, ev.names
-        te, re_deg = ev.translation_errors, ev.rotation_errors_deg
-    else:
-        summary = evaluate_test_skip(run_dir, test_skip, thresholds, device, progress)
-        names, te, re_deg = summary["names"], summary["translation_errors"], summary["rotation_errors_deg"]
+    ev = evaluate_run(run_dir, "test", out_dir=run_dir / "eval-test", device=device, thresholds=thresholds,
+                      progress=progress, skip=test_skip)
+    summary, names = ev.summary, ev.names
+    te, re_deg = ev.translation_errors, ev.rotation_errors_deg
     eval_seconds = time.perf_counter() - start
     record = {
         "config": cfg,

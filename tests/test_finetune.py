@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import tiny_overrides
+from helpers import assert_localize_matches_eval, tiny_overrides
 
 from transcamp import train as T
 from transcamp.errors import TransCampError
@@ -207,17 +207,5 @@ def test_tensorboard_events_are_written(synth_scene, tmp_path):
 def test_eval_and_localize_of_a_fine_tuned_run_agree(runs, tmp_path):
     """`transcamp eval` and `transcamp localize` both feed the fine-tuned backbone images (with
     the same windows and graphs they give the same poses)."""
-    from transcamp.evaluate import evaluate_run
-    from transcamp.localize import localize
-    from transcamp.posefile import read_poses
-
-    root, cache, result, _ = runs
-    run_dir = result["partial"].run_dir
-    ev = evaluate_run(run_dir, out_dir=tmp_path / "eval", device="cpu", graph_plot=False, progress=False)
-    out = tmp_path / "loc.txt"
-    localize(run_dir, root, out, sequential=True, pattern="seq-03/*.color.png", device="cpu",
-             intrinsics=root / "intrinsics.txt", progress=False)
-    table = read_poses(out)
-    assert table.names == ev.names
-    np.testing.assert_allclose(table.t, ev.t, atol=1e-4)
-    np.testing.assert_allclose(table.q, ev.q, atol=1e-4)
+    root, _, result, _ = runs
+    assert_localize_matches_eval(result["partial"].run_dir, root, tmp_path)

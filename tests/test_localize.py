@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import assert_localize_matches_eval
 from test_evaluate import tiny_run  # noqa: F401 - the shared trained run fixture
 
 from transcamp import cli
@@ -54,16 +55,7 @@ def test_folder_unordered_and_sequential(run_dir, query_folder, synth_scene, tmp
 
 def test_sequential_with_intrinsics_matches_eval(run_dir, synth_scene, tmp_path):
     """Same windows, graphs and features as `transcamp eval` on the test split -> same poses."""
-    from transcamp.evaluate import evaluate_run
-
-    ev = evaluate_run(run_dir, out_dir=tmp_path / "eval", device="cpu", graph_plot=False, progress=False)
-    out = tmp_path / "loc.txt"
-    localize(run_dir, synth_scene, out, sequential=True, pattern="seq-03/*.color.png", device="cpu",
-             intrinsics=synth_scene / "intrinsics.txt", progress=False)
-    table = read_poses(out)
-    assert table.names == ev.names
-    np.testing.assert_allclose(table.t, ev.t, atol=1e-4)
-    np.testing.assert_allclose(table.q, ev.q, atol=1e-4)
+    assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
 
 
 def test_folder_without_intrinsics(run_dir, query_folder, tmp_path):

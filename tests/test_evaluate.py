@@ -26,7 +26,6 @@ def tiny_run(tmp_path_factory, scene: Path, variant: str = "transcamp") -> Path:
     return run_dir
 
 
-
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, synth_scene) -> Path:
     return tiny_run(tmp_path_factory, synth_scene)

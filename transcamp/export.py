@@ -402,7 +402,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-verify", action="store_true", help="skip the comparison with the PyTorch model")
 
 
-
 def run(args: argparse.Namespace) -> int:
     meta = export_run(args.run, args.format, args.out, args.with_backbone, not args.no_verify,
                       parse_size(args.image_size, "--image-size"), args.opset)

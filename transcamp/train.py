@@ -113,7 +113,6 @@ DEFAULTS: dict[str, Any] = {
 DATA_KEYS = set(DEFAULTS["data"])
 VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet", "retrieval")
 OPTIMIZERS = ("sgd", "adam", "adamw")
-FREEZE_MODES = ("all", "partial", "none")  # model.backbones.FREEZE_MODES, without importing torch here
 
 
 # --------------------------------------------------------------------------- configuration
@@ -289,6 +288,8 @@ def validate_config(cfg: dict, where: str = "config") -> None:
     for key in ("window", "skip"):
         number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
     number("backbone.augment_copies", cfg["backbone"]["augment_copies"], integer=True)
+    from transcamp.model.backbones import FREEZE_MODES
+
     need(cfg["backbone"]["freeze"] in FREEZE_MODES, "backbone.freeze",
          f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")
     number("backbone.lr_scale", cfg["backbone"]["lr_scale"], positive=True)
@@ -364,9 +365,13 @@ def embed(frames, cache_root: str | Path, backbone_cfg: dict, device, copies: in
     return feats if copies else feats.unsqueeze(0) if isinstance(feats, torch.Tensor) else feats
 
 
+def _trains_backbone(backbone_cfg: dict) -> bool:
+    return backbone_cfg.get("freeze", "all") != "all"
+
+
 def fine_tunes(cfg: dict) -> bool:
     """Whether the run trains (part of) its backbone: images go through the model, not cached features."""
-    return cfg["backbone"].get("freeze", "all") != "all" and cfg["model"]["variant"] != "retrieval"
+    return _trains_backbone(cfg["backbone"]) and cfg["model"]["variant"] != "retrieval"
 
 
 def image_source(cfg: dict):
@@ -549,7 +554,7 @@ def build_network(variant: str, mc: dict, feature_dim: int, backbone: dict | Non
     """
     from transcamp.model import build_model
 
-    if backbone is not None and backbone.get("freeze", "all") != "all":
+    if backbone is not None and _trains_backbone(backbone):
         kwargs = dict(backbone=backbone["name"], backbone_weights=str(backbone["weights"]),
                       freeze=backbone["freeze"], train_bn=bool(backbone.get("train_bn", False)),
                       load_backbone_weights=load_weights)
@@ -584,14 +589,12 @@ def param_groups(model, backbone_lr_scale: float = 1.0) -> list[dict]:
     return groups
 
 
-def build_optimizer(params, optim_cfg: dict):
-    """The optimiser; ``params`` may be :func:`param_groups` (each group's ``lr_scale`` applied)."""
+def build_optimizer(groups: list[dict], optim_cfg: dict):
+    """The optimiser of :func:`param_groups`, each group at ``lr_start * lr_scale``."""
     import torch
 
     name, lr, wd = optim_cfg["name"], float(optim_cfg["lr_start"]), float(optim_cfg["weight_decay"])
-    params = list(params)
-    if params and isinstance(params[0], dict):
-        params = [dict(g, lr=lr * float(g.get("lr_scale", 1.0))) for g in params]
+    params = [dict(g, lr=lr * float(g["lr_scale"])) for g in groups]
     if name == "sgd":
         return torch.optim.SGD(params, lr=lr, momentum=float(optim_cfg["momentum"]),
                                nesterov=bool(optim_cfg["nesterov"]), weight_decay=wd)

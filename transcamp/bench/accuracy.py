@@ -73,7 +73,6 @@ STATS = (
 )
 
 
-
 def _names(text: str, allowed, argument: str) -> list[str]:
     items = [s.strip() for s in text.split(",") if s.strip()]
     bad = [s for s in items if s not in allowed]

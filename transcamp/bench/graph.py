@@ -29,7 +29,6 @@ from transcamp.errors import TransCampError
 WINDOWS = (8, 16, 32, 64)
 
 
-
 def _captures(data: Path, n: int) -> dict[str, tuple[list[Path], np.ndarray]]:
     """Image paths (capture order) and intrinsics of fox and kitti_seq1."""
     out = {}

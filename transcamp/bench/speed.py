@@ -339,7 +339,6 @@ def _parse_windows(text: str) -> list[int]:
     return out
 
 
-
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/bench/speed.json"), help="JSON file to write")
     parser.add_argument("--windows", default="8,16,32,64", help="window sizes N (default 8,16,32,64)")

@@ -150,8 +150,8 @@ def build_backbone(name: str = "efficientnet_lite0", weights: str = "imagenet",
     ResNet ``layer4``, Lite0 last block + head) or ``"none"`` (fine-tune everything).
     The classifier layer never trains (its output is not used). ``train_bn``: BatchNorm layers of
     the trained stages update their running statistics (default: kept, see :class:`Backbone`).
-    ``warn_random=False`` silences
-    the random-weights warning, for a model whose weights a checkpoint restores next.
+    ``warn_random=False`` silences the random-weights warning, for a model whose weights a
+    checkpoint restores next.
     """
     if name not in BACKBONES:
         raise TransCampError(f"unknown backbone {name!r}: choose one of {', '.join(BACKBONES)}")

@@ -168,12 +168,10 @@ class TransCamP(nn.Module):
         if node_mask is None:
             pooled, fmap = backbone(flat)
         else:
-            real = node_mask.flatten()
+            real = node_mask.flatten().nonzero().flatten()
             p_real, f_real = backbone(flat[real])
-            pooled = p_real.new_zeros((B * N,) + tuple(p_real.shape[1:])).index_copy(
-                0, real.nonzero().flatten(), p_real)
-            fmap = f_real.new_zeros((B * N,) + tuple(f_real.shape[1:])).index_copy(
-                0, real.nonzero().flatten(), f_real)
+            pooled = p_real.new_zeros((B * N,) + tuple(p_real.shape[1:])).index_copy(0, real, p_real)
+            fmap = f_real.new_zeros((B * N,) + tuple(f_real.shape[1:])).index_copy(0, real, f_real)
         return pooled.reshape(B, N, -1), fmap.reshape(B, N, fmap.shape[1], fmap.shape[2], fmap.shape[3])
 
     def forward(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:

@@ -8,22 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import tiny_overrides
+from helpers import tiny_run
 
 from transcamp import cli
 from transcamp.evaluate import evaluate_run, graph_statistics, surviving_edges
-
-
-def tiny_run(tmp_path_factory, scene: Path, variant: str = "transcamp") -> Path:
-    """A few-step run on the synthetic test scene, trained once per session and variant."""
-    from transcamp.train import load_config, train
-
-    base = tmp_path_factory.getbasetemp() / "tiny-runs"
-    run_dir = base / variant
-    if not (run_dir / "checkpoint.pt").is_file():
-        cfg = load_config("synth", tiny_overrides(scene, base / "cache", f"model.variant={variant}", steps=8))
-        train(cfg, run_dir, progress=False)
-    return run_dir
 
 
 @pytest.fixture(scope="module")

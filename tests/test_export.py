@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_evaluate import tiny_run  # noqa: F401 - the shared trained run fixture
+from helpers import tiny_run
 
 from transcamp import cli
 from transcamp.export import (
@@ -20,7 +20,7 @@ from transcamp.export import (
     load_exported,
     reference_outputs,
 )
-from transcamp.inference import load_run
+from transcamp.runs import load_run
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +30,9 @@ def run_dir(tmp_path_factory, synth_scene) -> Path:
 
 def _real_batch(run_dir: Path):
     """The first test window of the run, as predict_frames builds it, with its world-unit poses."""
+    from transcamp.batch import make_batch
+    from transcamp.data import embed
     from transcamp.evaluate import load_run_dataset
-    from transcamp.inference import make_batch
-    from transcamp.train import embed
 
     run = load_run(run_dir)
     ds, norm = load_run_dataset(run)

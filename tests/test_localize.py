@@ -8,8 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from helpers import assert_localize_matches_eval
-from test_evaluate import tiny_run  # noqa: F401 - the shared trained run fixture
+from helpers import assert_localize_matches_eval, tiny_run
 
 from transcamp import cli
 from transcamp.errors import TransCampError

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import random_batch
 
-from transcamp.loss import TERMS, GraphLoss, check_finite, nonfinite_terms, robust
+from transcamp.loss import TERMS, GraphLoss, describe_terms, nonfinite_terms, robust
 from transcamp.poses import random_rotation_quat, relative_qt
 
 
@@ -116,13 +117,10 @@ def test_nonfinite_check():
     assert nonfinite_terms(torch.tensor(4.0), ok) == []
     bad = dict(ok, abs_trans=torch.tensor(float("nan")))
     assert nonfinite_terms(torch.tensor(float("nan")), bad) == ["abs_trans", "total"]
-    with pytest.raises(FloatingPointError, match="step 7: abs_trans=nan"):
-        check_finite(torch.tensor(float("nan")), bad, step=7)
+    assert describe_terms(torch.tensor(float("nan")), bad, ["abs_trans", "total"]) == "abs_trans=nan, total=nan"
 
 
 def test_tiny_overfit():
-    from test_model_network import random_batch
-
     from transcamp.model import build_model
 
     torch.manual_seed(0)
@@ -135,7 +133,7 @@ def test_tiny_overfit():
     for _ in range(60):
         opt.zero_grad()
         total, terms = loss(model(batch), batch)
-        check_finite(total, terms)
+        assert nonfinite_terms(total, terms) == []
         total.backward()
         opt.step()
     assert float(total.detach()) < 0.1 * first

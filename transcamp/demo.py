@@ -23,7 +23,18 @@ import json
 import time
 from pathlib import Path
 
+import torch
+
+from transcamp.config import cache_root, load_config
+from transcamp.data import load_parts
 from transcamp.errors import TransCampError
+from transcamp.evaluate import evaluate_run
+from transcamp.hardware import resolve_device
+from transcamp.metrics import json_safe
+from transcamp.plots import plot_cdf, plot_trajectory
+from transcamp.runs import checkpoint_step
+from transcamp.synth import synthesize
+from transcamp.training.loop import train
 
 VARIANTS = ("transcamp", "posenet")
 
@@ -38,7 +49,6 @@ SETTINGS = {
 
 def _scene(out: Path, params: dict, seed: int) -> tuple[Path, bool]:
     """Render the scene unless ``out/scene`` already holds it with the same parameters."""
-    from transcamp.synth import synthesize
 
     scene = out / "scene"
     meta = scene / "synth.json"
@@ -56,7 +66,6 @@ def _scene(out: Path, params: dict, seed: int) -> tuple[Path, bool]:
 
 def demo_config(scene: Path, cache: Path, variant: str, mode: str, device: str) -> dict:
     """The packaged ``synth`` config pointed at the demo's scene and cache."""
-    from transcamp.train import load_config
 
     overrides = [f"data.root={scene}", f"cache.dir={cache}", f"model.variant={variant}",
                  f"train.device={device}"] + SETTINGS[mode]["overrides"]
@@ -68,11 +77,8 @@ def demo_config(scene: Path, cache: Path, variant: str, mode: str, device: str) 
 
 def _prepare(cfg: dict, device: str, progress: bool) -> str:
     """Embeddings and view-graph caches of both splits (what training would compute first)."""
-    import torch
 
-    from transcamp.train import load_parts, resolve_cache_dir
-
-    parts = load_parts(cfg, resolve_cache_dir(cfg), torch.device(device), progress, need_graph=True)
+    parts = load_parts(cfg, cache_root(cfg), torch.device(device), progress, need_graph=True)
     st = parts[0].graph.summary
     if not st:
         return f"{len(parts[0].train)} train + {len(parts[0].test)} test frames"
@@ -82,14 +88,10 @@ def _prepare(cfg: dict, device: str, progress: bool) -> str:
 
 def _train(cfg: dict, run_dir: Path, progress: bool) -> str:
     """Train, resume or skip a run; returns what was done."""
-    import torch
 
-    from transcamp.train import train
-
-    ckpt = run_dir / "checkpoint.pt"
     steps = int(cfg["train"]["steps"])
-    if ckpt.is_file():
-        done = int(torch.load(ckpt, map_location="cpu", weights_only=False).get("step", 0))
+    if (run_dir / "checkpoint.pt").is_file():
+        done = checkpoint_step(run_dir)
         if done >= steps:
             return f"reused (step {done})"
         train(cfg, run_dir, resume=True, progress=progress)
@@ -126,11 +128,6 @@ def side_by_side(summaries: dict[str, dict]) -> str:
 def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "auto", threads: int | None = 1,
              seed: int = 0, progress: bool = True) -> dict:
     """Run (or resume) the demo in ``out``; returns the summary written to ``out/summary.json``."""
-    import torch
-
-    from transcamp.evaluate import evaluate_run, resolve_device
-    from transcamp.metrics import json_safe
-    from transcamp.plots import plot_cdf, plot_trajectory
 
     if threads is not None:
         if threads < 1:
@@ -139,7 +136,7 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     mode = "fast" if fast else "full"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(device)
+    device = str(resolve_device(device))
     start = time.perf_counter()
     times: dict[str, float] = {}
     actions: dict[str, str] = {}

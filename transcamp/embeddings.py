@@ -14,7 +14,6 @@ with the same seed, so the cache stays valid across runs).
 from __future__ import annotations
 
 import hashlib
-import os
 import re
 from pathlib import Path
 from typing import Sequence
@@ -24,6 +23,9 @@ import torch
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
+from transcamp.io import write_atomic_torch
+from transcamp.model import build_backbone
+from transcamp.preprocess import ImageNormalizer, augmented_copy, load_image
 
 _SHARD_RE = re.compile(r"^shard-(\d+)\.pt$")
 
@@ -62,12 +64,8 @@ class FeatureStore:
 
     def add(self, names: Sequence[str], feats: torch.Tensor) -> None:
         """Store a batch and write it to a new shard at once (temp file + rename)."""
-        self.folder.mkdir(parents=True, exist_ok=True)
         feats = feats.detach().to("cpu", torch.float32).contiguous()
-        path = self.folder / f"shard-{self._next:06d}.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save({"names": list(names), "features": feats}, tmp)
-        os.replace(tmp, path)
+        write_atomic_torch(self.folder / f"shard-{self._next:06d}.pt", {"names": list(names), "features": feats})
         self._next += 1
         for name, feat in zip(names, feats):
             self.features[name] = feat
@@ -92,8 +90,6 @@ class BackboneEncoder:
 
     def __init__(self, name: str, weights: str | None = "imagenet", short_side: int = 256,
                  device: str | torch.device = "cpu"):
-        from transcamp.model import build_backbone
-        from transcamp.preprocess import ImageNormalizer
 
         self.name, self.weights, self.short_side = name, weights, int(short_side)
         self.device = torch.device(device)
@@ -118,7 +114,6 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
     Entry 0 along the first axis is the plain image, entries ``1..copies`` augmented copies.
     Features already in ``cache_dir`` are read back, the rest computed and written batch by batch.
     """
-    from transcamp.preprocess import augmented_copy, load_image
 
     frames = list(frames)
     if not frames:

@@ -26,8 +26,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
+from transcamp.config import data_sections
+from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
+from transcamp.hardware import resolve_device
+from transcamp.metrics import DEFAULT_THRESHOLDS, DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
+from transcamp.plots import plot_cdf, plot_trajectory
+from transcamp.posefile import read_poses, write_poses
+from transcamp.preprocess import PoseNormalizer
+from transcamp.runs import load_run
+from transcamp.score import format_summary
 
 SURVIVAL_SHARE = 0.5
 
@@ -50,30 +61,16 @@ class EvalResult:
     files: dict[str, Path] = field(default_factory=dict)
 
 
-def resolve_device(device: str) -> str:
-    """``auto`` -> ``cuda`` when available, else ``cpu``; anything else unchanged."""
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise TransCampError(f"--device {device}: CUDA is not available on this machine")
-    return device
-
-
 def load_run_dataset(run, data_index: int = 0):
     """The dataset the run was trained on (``data[data_index]`` of its config) and its normaliser."""
-    from transcamp.datasets import load_dataset
-    from transcamp.preprocess import PoseNormalizer
-    from transcamp.train import data_sections
 
     sections = data_sections(run.config)
     if not 0 <= data_index < len(sections):
         raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s) (0..{len(sections) - 1})")
     d = sections[data_index]
     ds = load_dataset(d["format"], d["root"], scene=d["scene"], split_every=d["split_every"])
-    normalizer = run.normalizer if data_index == 0 else PoseNormalizer.fit(ds.split("train"))
-    return ds, normalizer
+    return ds, run.normalizers[data_index] if data_index < len(run.normalizers) else PoseNormalizer.fit(
+        ds.split("train"))
 
 
 def surviving_edges(attention: np.ndarray | None, edges: np.ndarray, share: float = SURVIVAL_SHARE) -> np.ndarray:
@@ -114,8 +111,6 @@ def plot_graph(path, attention: np.ndarray, edges: np.ndarray, scores: np.ndarra
     Nodes sit on a circle in window order. On the right, surviving edges are solid, pruned edges
     dotted grey, and (global attention) non-edges with more than a uniform share dashed red.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
     n = edges.shape[0]
     angle = np.pi / 2 - 2 * np.pi * np.arange(n) / n
@@ -185,10 +180,6 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
     """
-    from transcamp.inference import load_run
-    from transcamp.metrics import DEFAULT_THRESHOLDS, json_safe, score_tables
-    from transcamp.plots import plot_cdf, plot_trajectory
-    from transcamp.posefile import read_poses, write_poses
 
     if skip is not None and int(skip) < 1:
         raise TransCampError(f"--skip must be >= 1, got {skip}")
@@ -244,7 +235,6 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
 
 def format_table(result: EvalResult) -> str:
     """The printed summary: ``transcamp score``'s table plus the view-graph figures."""
-    from transcamp.score import format_summary
 
     g = result.summary["graph"]
     lines = [format_summary(result.summary), "",
@@ -257,8 +247,6 @@ def format_table(result: EvalResult) -> str:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from transcamp.metrics import DEFAULT_THRESHOLDS_SPEC
-
     parser.add_argument("--run", required=True, type=Path, help="run directory written by `transcamp train`")
     parser.add_argument("--split", default="test", choices=("train", "test"), help="split to evaluate (default test)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval-SPLIT)")
@@ -279,8 +267,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from transcamp.metrics import parse_thresholds
-
     result = evaluate_run(args.run, args.split, args.out, args.device, args.cache,
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,

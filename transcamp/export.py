@@ -35,6 +35,9 @@ from torch import nn
 
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
+from transcamp.model import build_backbone
+from transcamp.preprocess import ImageNormalizer
+from transcamp.runs import load_run
 
 FORMATS = ("torchscript", "onnx")
 GRAPH_INPUTS = ["node_mask", "adj", "edge_mask", "rel_init", "order"]
@@ -131,8 +134,6 @@ def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
                              "ImageNet backbone would not match it: export with --with-backbone")
     backbone = image_mean = image_std = None
     if with_backbone:
-        from transcamp.model import build_backbone
-        from transcamp.preprocess import ImageNormalizer
 
         bb = run.config["backbone"]
         if tuned is not None:
@@ -224,7 +225,6 @@ class _ExportableMHA(nn.Module):
 
 def onnx_ready(net: ExportedNetwork) -> tuple[ExportedNetwork, int]:
     """A copy of ``net`` with batch-first ``nn.MultiheadAttention`` modules made shape-dynamic."""
-    import copy
 
     net = copy.deepcopy(net)
     swapped = 0
@@ -366,7 +366,6 @@ def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int,
 def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bool = False, check: bool = True,
                image_size: Tuple[int, int] = (341, 256), opset: int = 17) -> dict:
     """Export a run; returns the metadata (plus ``max_abs_diff`` when checked)."""
-    from transcamp.inference import load_run
 
     if fmt not in FORMATS:
         raise TransCampError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")

@@ -28,9 +28,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 
+from transcamp.data import embed
+from transcamp.datasets import Frame
 from transcamp.errors import TransCampError
+from transcamp.graph.cache import canonical
+from transcamp.graph.prepare import prepare_graph_cache
+from transcamp.hardware import resolve_device
+from transcamp.posefile import write_poses
+from transcamp.predict import inference_windows, predict_frames
+from transcamp.runs import load_run
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
@@ -49,19 +58,6 @@ class LocalizeResult:
     variant: str
     mode: str
     window: int
-
-
-def resolve_run_dir(path: str | Path) -> Path:
-    """``--checkpoint``: a run directory, or a ``checkpoint.pt`` inside one."""
-    path = Path(path)
-    if path.is_file():
-        path = path.parent
-    if not path.is_dir():
-        raise TransCampError(f"--checkpoint {path}: no such run directory or checkpoint file")
-    for name in ("config.yaml", "normalizer.json", "checkpoint.pt"):
-        if not (path / name).is_file():
-            raise TransCampError(f"--checkpoint {path}: {name} is missing (expected a `transcamp train` run)")
-    return path
 
 
 def is_video(path: Path) -> bool:
@@ -93,8 +89,6 @@ def _decode_pyav(path: Path, every: int):
 
 
 def _decode_opencv(path: Path, every: int):
-    import cv2
-
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise TransCampError(f"--images {path}: OpenCV cannot open the video")
@@ -116,7 +110,6 @@ def decode_video(path: Path, out_dir: Path, every: int = 1, backend: str = "auto
 
     ``backend``: ``pyav``, ``opencv`` or ``auto`` (PyAV when installed, else OpenCV).
     """
-    import cv2
 
     if backend not in ("auto", "pyav", "opencv"):
         raise TransCampError(f"--decoder {backend!r}: choose auto, pyav or opencv")
@@ -162,7 +155,6 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
 
 def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None) -> list:
     """Frames of the query images (identity placeholder poses), in the given order."""
-    from transcamp.datasets import Frame
 
     frames = []
     for i, p in enumerate(paths):
@@ -172,27 +164,10 @@ def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndar
     return frames
 
 
-def _window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
-    from transcamp.prepare import canonical
-
+def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
+    """The frame pairs inside the windows: the only pairs prediction reads, hence the only ones matched."""
     pairs = {canonical(frames[a].name, frames[b].name) for w in windows for a in w for b in w if a != b}
     return sorted(pairs)
-
-
-def build_query_graph(run, frames: Sequence, embeddings, window: int, skip: int, cache_root: Path,
-                      progress: bool = True):
-    """The GraphCache of the query frames: the pairs the windows of ``predict_frames`` will use."""
-    from transcamp.inference import inference_windows
-    from transcamp.prepare import GraphCache
-    from transcamp.train import frames_cache_dir, graph_settings, prepare_graph_cache
-
-    graph_cfg = dict(run.config["graph"], window=window, skip=skip, neighbours=None)
-    if frames[0].sequence:
-        return prepare_graph_cache(frames, cache_root, graph_cfg, progress=progress)
-    windows, _ = inference_windows(frames, window, skip, embeddings)
-    cache = GraphCache(frames_cache_dir(cache_root, frames) / "graph", graph_settings(graph_cfg))
-    cache.prepare(frames, _window_pairs(frames, windows), progress=progress)
-    return cache
 
 
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
@@ -200,10 +175,6 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
              pattern: str = "*", progress: bool = True) -> LocalizeResult:
     """Predict the poses of a folder of images or a video and write the poses file ``out``."""
-    from transcamp.evaluate import resolve_device
-    from transcamp.inference import load_run, predict_frames
-    from transcamp.posefile import write_poses
-    from transcamp.train import embed
 
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
@@ -215,8 +186,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         raise TransCampError(f"--images {images}: not a folder or a video ({', '.join(VIDEO_EXTS)})")
     sequential = video if sequential is None else sequential
     device = resolve_device(device)
-    run_dir = resolve_run_dir(checkpoint)
-    run = load_run(run_dir, device)
+    run = load_run(checkpoint, device, option="--checkpoint")
+    run_dir = run.run_dir
     window = run.window_size if window is None else int(window)
     skip = run.skip if skip is None else int(skip)
     if window < 1 or skip < 1:
@@ -235,11 +206,10 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
         graph = None
         if run.uses_graph and window > 1:
-            graph = build_query_graph(run, frames, emb, window, skip, cache_root, progress)
-        import torch
-
-        model = run.model.to(device) if isinstance(run.model, torch.nn.Module) else run.model
-        q, t, extras = predict_frames(model, frames, graph, emb, run.normalizer, window, skip, device,
+            windows, _ = inference_windows(frames, window, skip, emb)
+            graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
+                                        pairs=window_pairs(frames, windows))
+        q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
                                       progress=progress, images=run.image_source())
     names = [f.name for f in frames]
     no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)

@@ -122,11 +122,6 @@ def nonfinite_terms(total: torch.Tensor, terms: Dict[str, torch.Tensor]) -> List
     return bad
 
 
-def check_finite(total: torch.Tensor, terms: Dict[str, torch.Tensor], step: int | None = None) -> None:
-    """Raise ``FloatingPointError`` naming the non-finite loss terms (for the trainer)."""
-    bad = nonfinite_terms(total, terms)
-    if bad:
-        where = f" at step {step}" if step is not None else ""
-        values = ", ".join(f"{k}={float(terms[k].detach()) if k in terms else float(total.detach())}"
-                           for k in bad)
-        raise FloatingPointError(f"non-finite loss{where}: {values}")
+def describe_terms(total: torch.Tensor, terms: Dict[str, torch.Tensor], names: List[str]) -> str:
+    """``name=value, ...`` of the named loss parts (``"total"`` is the total), for error messages."""
+    return ", ".join(f"{k}={float(terms[k].detach()) if k in terms else float(total.detach())}" for k in names)

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from transcamp.errors import TransCampError
+from transcamp.io import write_atomic_text
 from transcamp.poses import quat_canonical, quat_inverse, quat_normalize
 
 UNIT_TOLERANCE = 1e-3
@@ -193,16 +192,7 @@ def write_poses(path, names, q, t, comment: str | None = None) -> Path:
     out.append(f"# {POSE_FIELDS}  (camera-to-world, quaternion w-first)")
     for n, qi, ti in zip(names, q, t):
         out.append(" ".join([n] + [_format_float(v) for v in (*ti, *qi)]))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write("\n".join(out) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic_text(path, "\n".join(out) + "\n")
 
 
 def read_pose_csv(path) -> PoseTable:

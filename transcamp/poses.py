@@ -65,11 +65,11 @@ def quat_canonical(q: torch.Tensor) -> torch.Tensor:
     return q * sign.unsqueeze(-1)
 
 
-@_numpy_compatible
-def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
+def quat_multiply_tensor(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``) of tensors; TorchScript-able,
+    so the network uses it directly (:func:`quat_multiply` also takes numpy arrays)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return torch.stack(
         (
             aw * bw - ax * bx - ay * by - az * bz,
@@ -79,6 +79,9 @@ def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         ),
         dim=-1,
     )
+
+
+quat_multiply = _numpy_compatible(quat_multiply_tensor)
 
 
 @_numpy_compatible

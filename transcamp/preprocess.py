@@ -10,36 +10,18 @@ anything geometric would invalidate the poses.
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
 from transcamp import poses
-from transcamp.datasets import robotcar
 from transcamp.errors import TransCampError
+from transcamp.io import read_rgb
+from transcamp.model.backbones import backbone_stats
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def read_rgb(path) -> np.ndarray:
-    """Full-resolution HxWx3 uint8 RGB; grey images are replicated, RobotCar Bayer images demosaiced."""
-    path = Path(path)
-    if not path.is_file():
-        raise TransCampError(f"image {path} does not exist")
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None:
-        raise TransCampError(f"image {path} is unreadable (not a decodable image file)")
-    if image.dtype != np.uint8:
-        image = (image / (np.iinfo(image.dtype).max / 255.0)).round().astype(np.uint8)
-    if image.ndim == 2:
-        return robotcar.demosaic(image) if robotcar.is_bayer_path(path) else np.repeat(image[:, :, None], 3, 2)
-    if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def resized_shape(width: int, height: int, short_side: int) -> tuple[int, int]:
@@ -71,7 +53,6 @@ class ImageNormalizer:
     @classmethod
     def for_backbone(cls, name: str) -> "ImageNormalizer":
         """The statistics the pretrained backbone was trained with (``model.backbones.backbone_stats``)."""
-        from transcamp.model.backbones import backbone_stats
 
         return cls(*backbone_stats(name))
 

@@ -13,10 +13,15 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from transcamp.errors import TransCampError
+from transcamp.metrics import DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
+from transcamp.plots import plot_cdf, plot_trajectory
+from transcamp.posefile import read_poses
+
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from transcamp.metrics import DEFAULT_THRESHOLDS_SPEC
-
     parser.add_argument("--pred", required=True, type=Path,
                         help="predicted poses file `name tx ty tz qw qx qy qz` (camera-to-world)")
     parser.add_argument("--gt", required=True, type=Path, help="ground-truth poses file, same format")
@@ -66,11 +71,6 @@ def format_summary(summary: dict) -> str:
 
 
 def _write_outputs(out: Path, args, summary: dict, rows: list[dict], pred, gt) -> None:
-    import numpy as np
-
-    from transcamp.metrics import json_safe
-    from transcamp.plots import plot_cdf, plot_trajectory
-
     out.mkdir(parents=True, exist_ok=True)
     record = dict(summary, pred=str(args.pred), gt=str(args.gt))
     (out / "metrics.json").write_text(json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
@@ -92,10 +92,6 @@ def _write_outputs(out: Path, args, summary: dict, rows: list[dict], pred, gt) -
 
 
 def run(args: argparse.Namespace) -> int:
-    from transcamp.errors import TransCampError
-    from transcamp.metrics import parse_thresholds, score_tables
-    from transcamp.posefile import read_poses
-
     thresholds = parse_thresholds(args.thresholds)
     gt = read_poses(args.gt)
     pred = read_poses(args.pred)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from transcamp.errors import TransCampError
 
@@ -643,7 +644,6 @@ def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequen
     total = num_sequences * frames_per_sequence
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=total, unit="frame", desc="rendering")
     for s in range(num_sequences):

@@ -22,7 +22,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shlex
 import shutil
 import time
@@ -30,10 +29,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from transcamp.cliargs import default_shared_data
+from transcamp.config import VARIANTS, load_config, needs_graph
+from transcamp.data import load_parts
+from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
-from transcamp.metrics import Threshold
+from transcamp.evaluate import evaluate_run
+from transcamp.hardware import machine_report, resolve_device
+from transcamp.io import write_atomic_json
+from transcamp.metrics import DEFAULT_THRESHOLDS, Threshold, json_safe
+from transcamp.plots import plot_cdf
+from transcamp.training.loop import train
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,6 @@ CAPTURES = {
     "synth": Capture("synth", "synth", Threshold(0.25, 5.0), "0.25 m and 5 deg"),
 }
 DEFAULT_CAPTURES = "fox,kitti_seq1"
-VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet", "retrieval")
 IGNORED_KEYS = (("train", "device"), ("cache", "dir"))
 STATS = (
     "median_translation_error",
@@ -127,7 +134,6 @@ def derive_validation(capture: str, root: Path, out: Path, split_every: int) -> 
     test frames are left out entirely. Frame names stay those of the original capture, so the
     caches of the capture are reused.
     """
-    from transcamp.datasets import load_dataset
 
     fmt = {"fox": "nerf", "kitti_seq1": "kitti"}.get(capture)
     if fmt is None:
@@ -205,9 +211,6 @@ def bench_run(
 
     ``test_skip``: the skip of the test windows (``transcamp eval --skip``); None: the run's own.
     """
-    from transcamp import train as T
-    from transcamp.evaluate import evaluate_run
-    from transcamp.metrics import json_safe
 
     marker = run_dir / "bench.json"
     if force and run_dir.exists():
@@ -221,9 +224,9 @@ def bench_run(
     else:
         resume = (run_dir / "checkpoint.pt").is_file()
         if resume:
-            _check_same(T.load_config(run_dir / "config.yaml"), cfg, run_dir)
+            _check_same(load_config(run_dir / "config.yaml"), cfg, run_dir)
         start = time.perf_counter()
-        step = T.train(cfg, run_dir, resume=resume, progress=progress).step
+        step = train(cfg, run_dir, resume=resume, progress=progress).step
         train_seconds = time.perf_counter() - start
     start = time.perf_counter()
     ev = evaluate_run(run_dir, "test", out_dir=run_dir / "eval-test", device=device, thresholds=thresholds,
@@ -245,9 +248,7 @@ def bench_run(
         "translation_errors": [float(x) for x in te],
         "rotation_errors_deg": [float(x) for x in re_deg],
     }
-    tmp = marker.with_name(".bench.json.tmp")
-    tmp.write_text(json.dumps(json_safe(record), indent=1))
-    os.replace(tmp, marker)
+    write_atomic_json(marker, json_safe(record), indent=1)
     return record, False
 
 
@@ -277,36 +278,6 @@ def aggregate(records: list[dict], recall_key: str) -> dict:
 
 
 # --------------------------------------------------------------------------- report
-
-
-def hardware() -> dict:
-    """CPU model, core counts, GPU (if any), library versions and the load when the run started."""
-    import torch
-
-    model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {
-        "cpu": model,
-        "nproc": usable,
-        "torch_threads": torch.get_num_threads(),
-        "gpu": gpu,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "platform": platform.platform(),
-        "load_average_at_start": list(load) if load else None,
-    }
 
 
 def _fmt(value, digits: int = 3, std=None) -> str:
@@ -499,14 +470,13 @@ def _budget(cfg: dict, test_skip: int | None) -> dict:
 
 def _prepare(cfg: dict, cache: Path, variants: list[str], device: str, progress: bool, record: Path):
     """Embeddings and view graphs of the capture, once for all variants; (parts, seconds to build)."""
-    from transcamp import train as T
 
-    need_graph = any(v not in ("posenet", "retrieval") for v in variants)
+    need_graph = any(needs_graph(v) for v in variants)
     print(
         f"[bench accuracy] caches (embeddings{', view graphs' if need_graph else ''}) in {cache}", flush=True
     )
     start = time.perf_counter()
-    parts = T.load_parts(cfg, cache, T.resolve_device(str(device), T.Dist()), progress, need_graph)
+    parts = load_parts(cfg, cache, resolve_device(str(device)), progress, need_graph)
     seconds = time.perf_counter() - start
     if record.is_file():
         seconds = json.loads(record.read_text())["seconds"]
@@ -527,15 +497,12 @@ def bench_capture(
     counter: list[int],
 ) -> dict:
     """Caches, every variant and seed, and the CDF plot of one capture -> its results entry."""
-    from transcamp import train as T
-    from transcamp.metrics import DEFAULT_THRESHOLDS
-    from transcamp.plots import plot_cdf
 
     spec = CAPTURES[capture]
     root = data / spec.folder
     if not root.is_dir():
         raise TransCampError(f"--data {data}: no {spec.folder}/ folder (the captures live in ../shared/data)")
-    k = T.load_config(spec.config, [f"data.root={root}"])["data"]["split_every"]
+    k = load_config(spec.config, [f"data.root={root}"])["data"]["split_every"]
     if args.validation:
         root = derive_validation(capture, root, out / "validation-data" / capture, k)
     user_sets = _capture_sets(args.overrides, capture)
@@ -544,7 +511,7 @@ def bench_capture(
     sets += user_sets
 
     def config(variant: str, seed: int) -> dict:
-        return T.load_config(spec.config, sets + [f"model.variant={variant}", f"train.seed={seed}"])
+        return load_config(spec.config, sets + [f"model.variant={variant}", f"train.seed={seed}"])
 
     print(f"[bench accuracy] {capture}", flush=True)
     progress = not args.no_progress
@@ -605,10 +572,6 @@ def bench_capture(
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from transcamp.metrics import json_safe
-
     started = time.perf_counter()
     captures = _names(args.captures, tuple(CAPTURES), "--captures")
     variants = _names(args.variants, VARIANTS, "--variants")
@@ -626,7 +589,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results = {
         "command": command_line(args, captures, variants, seeds),
-        "hardware": hardware(),
+        "hardware": machine_report(),
         "seeds": seeds,
         "validation": bool(args.validation),
         "captures": {},

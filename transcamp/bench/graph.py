@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +23,9 @@ import numpy as np
 
 from transcamp.cliargs import default_shared_data
 from transcamp.errors import TransCampError
+from transcamp.graph.features import METHODS, extract, load_gray
+from transcamp.graph.matching import match_pair
+from transcamp.hardware import machine_report
 
 WINDOWS = (8, 16, 32, 64)
 
@@ -55,9 +56,6 @@ def _capped_pairs(n: int, k: int) -> list[tuple[int, int]]:
 
 
 def _bench_method(paths: list[Path], K: np.ndarray, method: str, args) -> dict:
-    from transcamp.features import extract, load_gray
-    from transcamp.matching import match_pair
-
     kps, t_load, t_ext = [], [], []
     c0 = time.process_time()
     for p in paths:
@@ -138,10 +136,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2
-
-    from transcamp.features import METHODS
-
     data = args.data or default_shared_data()
     if not data.exists():
         raise TransCampError(f"--data {data}: folder not found")
@@ -156,12 +150,7 @@ def run(args: argparse.Namespace) -> int:
     result = {
         "command": "transcamp bench graph "
         + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "graph"] else []),
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "opencv": cv2.__version__,
-            "opencv_threads": cv2.getNumThreads(),
-        },
+        "machine": machine_report(),
         "settings": {
             "long_side": args.long_side,
             "max_keypoints": args.max_keypoints,

@@ -28,8 +28,8 @@ import argparse
 import cProfile
 import json
 import os
-import platform
 import pstats
+import resource
 import statistics
 import sys
 import tempfile
@@ -40,9 +40,19 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
 
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
+from transcamp.graph.cache import GraphSettings
+from transcamp.graph.features import extract, load_gray
+from transcamp.graph.matching import match_pair
+from transcamp.graph.viewgraph import build_graph, collate
+from transcamp.hardware import cpu_model, machine_report, resolve_device
+from transcamp.metrics import json_safe
+from transcamp.model import build_backbone, build_model
+from transcamp.preprocess import ImageNormalizer, load_image
+from transcamp.synth import synthesize
 
 OVERHEAD_LIMIT = 0.15
 FPS_TARGET = 5.0
@@ -64,7 +74,6 @@ class PeakMemory:
             with open("/proc/self/statm") as fh:
                 return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
         except (OSError, ValueError, AttributeError):
-            import resource
 
             return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
@@ -74,8 +83,6 @@ class PeakMemory:
             self._stop.wait(0.001)
 
     def __enter__(self):
-        import torch
-
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             torch.cuda.reset_peak_memory_stats(self.device)
@@ -88,8 +95,6 @@ class PeakMemory:
         return self
 
     def __exit__(self, *exc):
-        import torch
-
         _, py_peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         self._stop.set()
@@ -111,7 +116,6 @@ class PeakMemory:
 
 def timed(fn: Callable[[], object], repeats: int, device, frames: int, warmup: bool = True) -> tuple[dict, object]:
     """Median seconds of ``fn`` over ``repeats`` runs (after a warm-up), its peak memory, its last result."""
-    import torch
 
     def sync():
         if device.type == "cuda":
@@ -134,7 +138,6 @@ def timed(fn: Callable[[], object], repeats: int, device, frames: int, warmup: b
 
 def render_frames(folder: Path, count: int, size: tuple[int, int], seed: int = 0) -> list[Path]:
     """``count`` consecutive frames of the synthetic scene (one hand-held sequence)."""
-    from transcamp.synth import synthesize
 
     synthesize(folder, seed=seed, num_sequences=1, frames_per_sequence=count, test_sequences=0, size=size,
                depth=False)
@@ -146,10 +149,7 @@ class Pipeline:
 
     def __init__(self, paths: list[Path], backbone_name: str, weights: str, device, graph_settings, model_cfg: dict,
                  short_side: int):
-        import torch
 
-        from transcamp.model import build_backbone, build_model
-        from transcamp.preprocess import ImageNormalizer, load_image
 
         self.device = device
         self.settings = graph_settings
@@ -164,8 +164,6 @@ class Pipeline:
                          for key, variant in NETWORKS.items()}
 
     def features(self, n: int) -> list:
-        from transcamp.features import extract, load_gray
-
         s = self.settings
         out = []
         for p in self.paths[:n]:
@@ -176,9 +174,6 @@ class Pipeline:
         return out
 
     def matching(self, keypoints: list):
-        from transcamp.matching import match_pair
-        from transcamp.viewgraph import build_graph
-
         s = self.settings
         n = len(keypoints)
         matches = {(i, j): match_pair(keypoints[i], keypoints[j], K_i=self.K, K_j=self.K, **s.match_kwargs())
@@ -186,17 +181,11 @@ class Pipeline:
         return build_graph([kp.size for kp in keypoints], matches, s.corr_per_edge)
 
     def embed(self, n: int):
-        import torch
-
         with torch.no_grad():
             pooled, _ = self.backbone(self.image_tensors[:n].to(self.device))
         return pooled
 
     def batch(self, graph, feats) -> dict:
-        import torch
-
-        from transcamp.viewgraph import collate
-
         batch = collate([graph])
         n = feats.shape[0]
         batch["features"] = feats.reshape(1, n, -1).float()
@@ -204,8 +193,6 @@ class Pipeline:
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def network(self, key: str, batch: dict):
-        import torch
-
         with torch.no_grad():
             return self.networks[key](batch)
 
@@ -233,10 +220,6 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
           features: str = "sift", max_keypoints: int = 1024, threads: int | None = None, profile: bool = True,
           progress: bool = True) -> dict:
     """Measure every stage at every window size; returns the JSON-ready result."""
-    import torch
-
-    from transcamp.evaluate import resolve_device
-    from transcamp.prepare import GraphSettings
 
     if not windows or any(n < 1 for n in windows):
         raise TransCampError(f"--windows must be positive integers, got {windows}")
@@ -244,15 +227,13 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
         raise TransCampError(f"--repeats must be >= 1, got {repeats}")
     if threads:
         torch.set_num_threads(threads)
-    dev = torch.device(resolve_device(device))
+    dev = resolve_device(device)
     model_cfg = dict(model_cfg or {})
     settings = GraphSettings(features=features, max_keypoints=max_keypoints, long_side=max(size))
     result: dict = {
         "device": str(dev),
-        "device_name": (torch.cuda.get_device_name(dev) if dev.type == "cuda"
-                        else platform.processor() or platform.machine()),
-        "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__, "python": platform.python_version(), "image_size": list(size),
+        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
+        "hardware": machine_report(), "torch_threads": torch.get_num_threads(), "image_size": list(size),
         "backbone": backbone, "graph_settings": settings.to_dict(), "repeats": repeats,
         "model": {"defaults": "transcamp.model.ModelConfig", **model_cfg},
         "command": ("transcamp bench speed " + " ".join(sys.argv[3:])) if sys.argv[1:3] == ["bench", "speed"]
@@ -279,11 +260,12 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
             for key in NETWORKS:
                 row[key] = timed(lambda key=key, batch=batch: pipe.network(key, batch), repeats, dev, n)[0]
             parts = ("features", "matching", "backbone", "transcamp")
-            e2e_ms = sum(row[k]["ms_per_frame"] for k in parts)
-            row["end_to_end"] = {"ms_per_frame": e2e_ms, "fps": 1000.0 / max(e2e_ms, 1e-9),
-                                 "peak_rss_delta_mb": max(row[k]["peak_rss_delta_mb"] for k in parts),
-                                 "tracemalloc_peak_mb": max(row[k]["tracemalloc_peak_mb"] for k in parts),
+            stages_ms = sum(row[k]["ms_per_frame"] for k in parts)
+            row["stages_sum"] = {"ms_per_frame": stages_ms, "fps": 1000.0 / max(stages_ms, 1e-9),
                                  "definition": "sum of the stage medians " + " + ".join(parts)}
+            row["end_to_end"] = timed(lambda n=n: pipe.end_to_end(n), repeats, dev, n, warmup=False)[0]
+            row["end_to_end"]["definition"] = ("one window measured as a whole: features, matching of every pair, "
+                                               "backbone, TransCamP network (images already decoded)")
             bb = row["backbone"]["ms_per_frame"]
             row["network_overhead_vs_backbone"] = {
                 key: row[key]["ms_per_frame"] / bb if bb > 0 else None for key in NETWORKS}
@@ -299,7 +281,8 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
                                         "definition": "TransCamP network time (after the backbone) / backbone time, "
                                                       "per frame"},
             "end_to_end_fps": {"value": e2e, "limit": FPS_TARGET, "met": bool(e2e >= FPS_TARGET),
-                               "definition": "features + matching + backbone + TransCamP network, frames/s"},
+                               "definition": "one window measured end to end (features, matching, backbone, "
+                                             "TransCamP network), frames/s"},
         }
         targets = result["targets"]
         missed = not (targets["graph_temporal_overhead"]["met"] and targets["end_to_end_fps"]["met"])
@@ -358,7 +341,6 @@ def run(args: argparse.Namespace) -> int:
     result = bench(_parse_windows(args.windows), args.repeats, args.device, parse_size(args.size, "--size"),
                    args.backbone, model_cfg=model_cfg, features=args.features, max_keypoints=args.max_keypoints,
                    threads=args.threads or None, profile=not args.no_profile)
-    from transcamp.metrics import json_safe
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(json_safe(result), indent=2) + "\n")

@@ -6,6 +6,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from transcamp import poses
 from transcamp.errors import TransCampError
@@ -94,8 +95,6 @@ def w2c_quat_to_qt(q_w2c: np.ndarray, t_w2c: np.ndarray | None = None, center: n
 
 def image_size(path: Path) -> tuple[int, int] | None:
     """(width, height) from the image header, or None when missing/unreadable."""
-    from PIL import Image, UnidentifiedImageError
-
     try:
         with Image.open(path) as im:
             return im.size

@@ -15,9 +15,10 @@ the camera-INS lever arm is not applied. Positions are given relative to :data:`
 are dropped with a counted warning. K is None (the raw images are distorted; the SDK's
 undistortion look-up tables are not used).
 
-Demosaicing: ``cv2.cvtColor(raw, cv2.COLOR_BayerGR2RGB)``. OpenCV names a Bayer code by the
-colours of the second row's second and third pixels, so the GBRG sensor (first row G B, second
-row R G) is OpenCV's "GR" pattern; ``tests/test_datasets_robotcar.py`` checks this on a mosaic of
+Demosaicing (``io.demosaic``, which every image reader calls):
+``cv2.cvtColor(raw, cv2.COLOR_BayerGR2RGB)``. OpenCV names a Bayer code by the colours of the
+second row's second and third pixels, so the GBRG sensor (first row G B, second row R G) is
+OpenCV's "GR" pattern; ``tests/test_datasets_robotcar.py`` checks this on a mosaic of
 known colours.
 """
 
@@ -26,7 +27,6 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from transcamp import poses
@@ -34,10 +34,10 @@ from transcamp.datasets import common
 from transcamp.datasets.frame import Dataset, Frame
 from transcamp.datasets.splits import check_sequences_exist
 from transcamp.errors import TransCampError
+from transcamp.io import BAYER_CAMERA_FOLDERS
 
 DEFAULT_SPLIT_EVERY = 5  # only for a folder of traversals without --scene loop|full
-BAYER_CODE = cv2.COLOR_BayerGR2RGB
-CAMERA_FOLDERS = ("centre", "left", "right")
+CAMERA_FOLDERS = BAYER_CAMERA_FOLDERS
 
 # MapNet's splits (Brahmbhatt et al., CVPR 2018), from the non-comment lines of
 # github.com/NVlabs/geomapnet data/deepslam_data/RobotCar/{loop,full}/{train,test}_split.txt.
@@ -51,17 +51,6 @@ SPLITS: dict[str, dict[str, list[str]]] = {
 R_VEHICLE_CAMERA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 ORIGIN_NED = np.array([5735000.0, 620000.0, 0.0])
 INS_COLUMNS = ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw")
-
-
-def demosaic(raw: np.ndarray) -> np.ndarray:
-    """Raw GBRG Bayer image (HxW uint8) -> HxWx3 RGB uint8."""
-    return cv2.cvtColor(np.ascontiguousarray(raw), BAYER_CODE)
-
-
-def is_bayer_path(path: Path) -> bool:
-    """Whether ``path`` is a raw RobotCar stereo image (``.../stereo/<camera>/<timestamp>.png``)."""
-    path = Path(path)
-    return path.parent.name in CAMERA_FOLDERS and path.parent.parent.name == "stereo" and path.stem.isdigit()
 
 
 def euler_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:

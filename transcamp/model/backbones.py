@@ -19,15 +19,16 @@ from pathlib import Path
 from typing import List, Tuple
 
 import torch
+import torchvision
 from torch import nn
 
+from ..config import FREEZE_MODES
 from ..errors import TransCampError
 from .efficientnet_lite import LITE0_MEAN, LITE0_STD, EfficientNetLite0
 
 log = logging.getLogger(__name__)
 
 BACKBONES = ("efficientnet_lite0", "resnet18", "resnet34", "resnet50")
-FREEZE_MODES = ("all", "partial", "none")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 OUT_DIMS = {"efficientnet_lite0": 1280, "resnet18": 512, "resnet34": 512, "resnet50": 2048}
@@ -123,8 +124,6 @@ class Backbone(nn.Module):
 
 
 def _torchvision_resnet(name: str, weights: str) -> nn.Module:
-    import torchvision
-
     ctor = getattr(torchvision.models, name)
     net = ctor(weights=None)
     if weights == "imagenet":

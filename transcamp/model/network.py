@@ -23,14 +23,16 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import nn
 
+from ..config import NETWORK_VARIANTS
 from ..errors import TransCampError
+from ..poses import quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
 from .graph_transformer import GraphTransformerLayer
 from .heads import AbsolutePoseHead, RelativePoseHead, unit_canonical
 from .mpnn import CorrespondenceEncoder, MPNNLayer
 from .temporal import TemporalEncoder
 
-VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet")
+VARIANTS = NETWORK_VARIANTS
 
 
 @dataclass
@@ -194,7 +196,7 @@ class TransCamP(nn.Module):
             qi, qj = q.unsqueeze(2).expand(-1, -1, N, -1), q.unsqueeze(1).expand(-1, N, -1, -1)
             ti, tj = t.unsqueeze(2).expand(-1, -1, N, -1), t.unsqueeze(1).expand(-1, N, -1, -1)
             qi_inv = qi * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
-            edge_q = unit_canonical(_quat_mul(qi_inv, qj))
+            edge_q = unit_canonical(quat_multiply_tensor(qi_inv, qj))
             edge_t = _quat_rotate(qi_inv, tj - ti)
             eye = torch.eye(N, dtype=x.dtype, device=x.device).unsqueeze(0)
             pair = (node_mask.unsqueeze(2) & node_mask.unsqueeze(1)).to(x.dtype)
@@ -235,15 +237,6 @@ class TransCamP(nn.Module):
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)
         return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
-
-
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return torch.stack((aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw), -1)
 
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

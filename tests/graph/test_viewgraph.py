@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from transcamp.errors import TransCampError
-from transcamp.features import extract_file
-from transcamp.matching import match_pair
+from transcamp.graph.features import extract_file
+from transcamp.graph.matching import match_pair
+from transcamp.graph.viewgraph import build_graph, collate, empty_graph, graph_from_keypoints, sample_indices
 from transcamp.poses import quat_multiply
-from transcamp.viewgraph import build_graph, collate, empty_graph, graph_from_keypoints, sample_indices
 
 IDS = (0, 1, 2, 3, 40)
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import types
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from transcamp import prepare as prep
 from transcamp.errors import TransCampError
-from transcamp.features import extract_file
-from transcamp.prepare import GraphCache, GraphSettings, prepare_frames, select_pairs
-from transcamp.viewgraph import graph_from_keypoints
+from transcamp.graph import prepare as prep
+from transcamp.graph.cache import GraphCache, GraphSettings, select_pairs, two_view_errors
+from transcamp.graph.features import extract_file
+from transcamp.graph.prepare import prepare_frames
+from transcamp.graph.viewgraph import graph_from_keypoints
 
 SETTINGS = GraphSettings(long_side=320, max_keypoints=384, two_view=True, corr_per_edge=8)
 
@@ -168,7 +167,7 @@ def test_cli_prepare_prints_statistics(frames, tmp_path, monkeypatch, capsys):
         calls.update(fmt=fmt, root=root, scene=scene, split_every=split_every)
         return FakeDataset()
 
-    monkeypatch.setitem(sys.modules, "transcamp.datasets", types.SimpleNamespace(load_dataset=load_dataset))
+    monkeypatch.setattr(prep, "load_dataset", load_dataset)
     parser = argparse.ArgumentParser()
     prep.configure_parser(parser)
     args = parser.parse_args(
@@ -194,7 +193,9 @@ def test_cli_prepare_prints_statistics(frames, tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "edges per node" in out and "m_ij on edges" in out and "per pair" in out
     assert calls == {"fmt": "kitti", "root": Path("R"), "scene": None, "split_every": 5}
-    assert GraphCache(tmp_path).graph([f.name for f in frames[:2]]).num_edges == 1
+    folder = prep.graph_cache_dir(frames[:4], tmp_path)  # the layout training uses
+    assert GraphCache(folder).graph([f.name for f in frames[:2]]).num_edges == 1
+    assert GraphCache(folder).settings == prep.graph_settings(prep.config_from_args(args)["graph"])
 
 
 def test_two_view_errors_against_known_poses():
@@ -215,13 +216,13 @@ def test_two_view_errors_against_known_poses():
     a = Posed(qa, np.array([1.0, 2.0, 3.0]))
     b = Posed(np.asarray(quat_multiply(qa, turn([0, 1, 0], 10.0))), a.t + 2.0 * _rotate(qa, [0, 0, 1.0]))
     exact = np.concatenate([turn([0, 1, 0], 10.0), [0, 0, 1.0]])
-    assert np.allclose(prep.two_view_errors(exact, a, b), (0.0, 0.0), atol=1e-6)
+    assert np.allclose(two_view_errors(exact, a, b), (0.0, 0.0), atol=1e-6)
     inverted = np.concatenate([turn([0, 1, 0], -10.0), [0, 0, -1.0]])  # T_ba instead of T_ab
-    assert np.allclose(prep.two_view_errors(inverted, a, b), (20.0, 180.0), atol=1e-5)
+    assert np.allclose(two_view_errors(inverted, a, b), (20.0, 180.0), atol=1e-5)
     tilted = np.concatenate([quat_multiply(turn([0, 1, 0], 10.0), turn([1, 0, 0], 2.0)),
                              [0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))]])
-    assert np.allclose(prep.two_view_errors(tilted, a, b), (2.0, 5.0), atol=1e-5)
-    assert prep.two_view_errors(exact, a, Posed(None, None)) is None
+    assert np.allclose(two_view_errors(tilted, a, b), (2.0, 5.0), atol=1e-5)
+    assert two_view_errors(exact, a, Posed(None, None)) is None
 
 
 def _rotate(q, v):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from transcamp.errors import TransCampError
-from transcamp.features import extract, extract_file, load_gray, normalize_xy
+from transcamp.graph.features import extract, extract_file, load_gray, normalize_xy
 
 
 @pytest.fixture(scope="module")

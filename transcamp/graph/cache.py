@@ -1,28 +1,25 @@
-"""`transcamp prepare`: the on-disk feature/match cache behind the view graphs, plus graph statistics.
+"""The on-disk feature/match cache behind the view graphs (:class:`GraphCache`).
 
-Cache layout (``CACHE`` = ``--cache``)::
+Layout of one dataset's graph cache (``CACHE/<dataset>-<hash>/graph``, see ``io.dataset_cache_dir``)::
 
-    CACHE/current.json            settings of the last prepare (read by ``GraphCache(CACHE)``)
-    CACHE/features-<fhash>/       one ``<name>-<sha1>.npz`` per frame (xy, desc, size, scale, global, seconds)
-    CACHE/matches-<mhash>/        one ``<sha1 of the pair>.npz`` per matched pair, edge or not
-                                  (idx, xy_i, xy_j, num_inliers, num_matches, score, rel_init, seconds)
-    CACHE/matches-<mhash>/stats.json   graph statistics of the last prepare
+    current.json                 settings of the last prepare (read by ``GraphCache(folder)``)
+    features-<fhash>/            one ``<name>-<sha1>.npz`` per frame (xy, desc, size, scale, global, seconds)
+    matches-<mhash>/             one ``<sha1 of the pair>.npz`` per matched pair, edge or not
+                                 (idx, xy_i, xy_j, num_inliers, num_matches, score, rel_init, seconds)
+    matches-<mhash>/stats.json   graph statistics of the last prepare
 
 ``fhash`` hashes the feature settings, ``mhash`` the feature and matching settings, so changing the
 matcher keeps the features and changing anything gives new folders (old ones stay until deleted).
-Every file is written to a temporary name and renamed (``os.replace``): a file that exists is
-complete, and an interrupted prepare resumes where it stopped. Entries are keyed by frame name
-(the path relative to the dataset root): use one cache folder per dataset.
+Every file is written atomically (``io.write_atomic_*``): a file that exists is complete, and an
+interrupted prepare resumes where it stopped. Entries are keyed by frame name (the path relative
+to the dataset root), hence one cache folder per dataset.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
-import io
 import json
-import os
 import re
 import sys
 import time
@@ -31,34 +28,47 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
-from transcamp.features import METHODS, Keypoints, extract, load_gray
-from transcamp.matching import PairMatch, match_pair
-from transcamp.viewgraph import ViewGraph, build_graph
+from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
+from transcamp.graph.matching import PairMatch, match_pair
+from transcamp.graph.viewgraph import ViewGraph, build_graph
+from transcamp.io import write_atomic_json, write_atomic_npz
+from transcamp.poses import quat_angle, relative_qt
 
 CACHE_VERSION = 1
+
+
 PAIR_MODES = ("temporal", "retrieval", "all")
+
+
 GLOBAL_SIZE = 16
+
+
 _FEATURE_KEYS = ("features", "max_keypoints", "long_side")
+_DEFAULT = DEFAULTS["graph"]
 
 
 @dataclass(frozen=True)
 class GraphSettings:
     """Everything that changes the cached features, matches or assembled graphs."""
 
-    features: str = "sift"
-    max_keypoints: int = 1024
-    long_side: int | None = 640
-    ratio: float = 0.8
-    min_inliers: int = 15
-    ransac: str = "magsac"
-    threshold: float = 1.0
-    n_ref: int | None = None
-    use_intrinsics: bool = True
-    two_view: bool = False
-    corr_per_edge: int = 32
+    features: str = _DEFAULT["features"]
+    max_keypoints: int = _DEFAULT["max_keypoints"]
+    long_side: int | None = _DEFAULT["long_side"]
+    ratio: float = _DEFAULT["ratio"]
+    min_inliers: int = _DEFAULT["min_inliers"]
+    ransac: str = _DEFAULT["ransac"]
+    threshold: float = _DEFAULT["threshold"]
+    n_ref: int | None = _DEFAULT["n_ref"]
+    use_intrinsics: bool = _DEFAULT["use_intrinsics"]
+    two_view: bool = _DEFAULT["two_view"]
+    corr_per_edge: int = _DEFAULT["corr_per_edge"]
 
     def __post_init__(self) -> None:
         if self.features not in METHODS:
@@ -115,26 +125,8 @@ def _pair_key(a: str, b: str) -> str:
     return hashlib.sha1(f"{a}\n{b}".encode()).hexdigest()[:24]
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    _atomic_write(path, buf.getvalue())
-
-
-def _atomic_json(path: Path, obj) -> None:
-    _atomic_write(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
-
-
 def global_descriptor(kp_gray: np.ndarray) -> np.ndarray:
     """Cheap global descriptor: 16x16 grey thumbnail, zero mean, unit norm (cosine = dot)."""
-    import cv2
 
     g = (
         cv2.resize(kp_gray, (GLOBAL_SIZE, GLOBAL_SIZE), interpolation=cv2.INTER_AREA)
@@ -230,7 +222,7 @@ class GraphCache:
                 meta = d / "settings.json"
                 if not meta.exists():
                     sd = settings.to_dict()
-                    _atomic_json(meta, {k: sd[k] for k in keys} if keys else sd)
+                    write_atomic_json(meta, {k: sd[k] for k in keys} if keys else sd, sort_keys=True)
         except OSError as exc:
             raise TransCampError(f"{self.root}: cannot create the cache folder ({exc})") from exc
         self._kp: OrderedDict[str, Keypoints] = OrderedDict()
@@ -262,7 +254,7 @@ class GraphCache:
         kp = extract(gray, s.features, s.max_keypoints)
         glob = global_descriptor(gray)
         sec = time.perf_counter() - t0
-        _atomic_savez(
+        write_atomic_npz(
             self.feature_path(frame.name),
             xy=kp.xy,
             desc=kp.desc,
@@ -323,7 +315,7 @@ class GraphCache:
         m = match_pair(kp_a, kp_b, K_i=a.K if use_k else None, K_j=b.K if use_k else None, **s.match_kwargs())
         sec = time.perf_counter() - t0
         rel = np.zeros(0, np.float32) if m.rel_init is None else m.rel_init
-        _atomic_savez(
+        write_atomic_npz(
             self.pair_path(a.name, b.name),
             idx=m.idx,
             xy_i=m.xy_i,
@@ -378,7 +370,6 @@ class GraphCache:
         ``callback(kind, key)`` runs after each item is written (``kind`` is "features" or "pair").
         Returns counts of computed and reused items.
         """
-        from tqdm import tqdm
 
         by_name = {f.name: f for f in frames}
         todo_f = [f for f in frames if not self.has_features(f.name)]
@@ -481,9 +472,6 @@ def two_view_errors(rel_init: np.ndarray, fa, fb) -> tuple[float, float] | None:
     A check of the view graph: how well the essential-matrix poses that start the edges
     (``graph.two_view``) agree with the dataset's poses.
     """
-    import torch
-
-    from transcamp.poses import quat_angle, relative_qt
 
     poses = [getattr(f, key, None) for f in (fa, fb) for key in ("q", "t")]
     poses = [np.asarray(p, dtype=np.float64) if p is not None else None for p in poses]
@@ -498,138 +486,3 @@ def two_view_errors(rel_init: np.ndarray, fa, fb) -> tuple[float, float] | None:
     cos = float(np.clip(t_gt @ t_est / norms, -1.0, 1.0))
     return rot, float(np.degrees(np.arccos(cos)))
 
-
-def prepare_frames(
-    frames: Sequence,
-    cache_dir: str | Path,
-    settings: GraphSettings | None = None,
-    pairs: str = "temporal",
-    k: int = 7,
-    r: int = 0,
-    progress: bool = True,
-    callback: Callable[[str, str], None] | None = None,
-) -> GraphCache:
-    """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
-
-    Resumable (existing results are reused); writes ``stats.json`` next to the matches and
-    ``current.json`` in ``cache_dir``. The returned cache has
-    ``pairs`` (selected) and ``summary`` (statistics) attributes.
-    """
-    frames = list(frames)
-    if not frames:
-        raise TransCampError("prepare: no frames to prepare")
-    settings = settings or GraphSettings()
-    cache = GraphCache(cache_dir, settings)
-    cache.prepare(frames, [], progress=progress, callback=callback)
-    need_glob = pairs == "retrieval" or (pairs == "temporal" and r > 0)
-    desc = cache.global_descriptors([f.name for f in frames]) if need_glob else None
-    selected = select_pairs(frames, pairs, k, r, desc)
-    feat_run = cache.last_run
-    cache.prepare(frames, selected, progress=progress, callback=callback)
-    cache.last_run["features_computed"] = feat_run["features_computed"]
-    cache.last_run["features_reused"] = feat_run["features_reused"]
-    cache.last_run.update(pairs_mode=pairs, k=k, r=r)
-    cache.pairs = selected
-    cache.summary = cache.stats(frames, selected)
-    _atomic_json(cache.match_dir / "stats.json", cache.summary)
-    _atomic_json(cache.root / "current.json", {"settings": settings.to_dict()})
-    return cache
-
-
-def format_stats(st: dict) -> str:
-    """Human-readable summary of :meth:`GraphCache.stats`."""
-
-    def q(d, fmt="{:.3g}"):
-        return " ".join(f"{k}={fmt.format(v)}" for k, v in d.items()) if d else "-"
-
-    sp, si = st["seconds_per_pair"], st["seconds_per_image"]
-    lines = [
-        (
-            f"frames {st['num_frames']}, pairs {st['num_pairs']}, edges {st['num_edges']} "
-            f"({100 * st['edge_fraction']:.0f}% of matched pairs), isolated frames {st['isolated_frames']}"
-        ),
-        f"edges per node: {q(st['edges_per_node'])}",
-        f"m_ij on edges:  {q(st['m_ij_edges'])}",
-        f"inliers/edge:   {q(st['inliers_per_edge'])}",
-        *([f"two-view pose vs ground truth, {tv['edges']} edges: rotation error [deg] "
-           f"{q(tv['rotation_error_deg'])}; translation direction error [deg] {q(tv['direction_error_deg'])}"]
-          if (tv := st.get("two_view_vs_ground_truth")) and tv["edges"] else []),
-        f"time per image {1000 * si:.1f} ms, per pair {1000 * sp:.1f} ms"
-        if si and sp is not None
-        else f"time per image {si}, per pair {sp}",
-    ]
-    return "\n".join(lines)
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--format", required=True, help="dataset format (as for `transcamp info`)")
-    parser.add_argument("--root", required=True, type=Path, help="dataset root folder")
-    parser.add_argument("--scene", default=None, help="scene inside the root, where the format has scenes")
-    parser.add_argument("--split", default="train", choices=("train", "test", "all"))
-    parser.add_argument(
-        "--split-every",
-        type=int,
-        default=None,
-        metavar="K",
-        help="every K-th frame is test (formats without an official split)",
-    )
-    parser.add_argument("--cache", required=True, type=Path, help="cache folder (one per dataset)")
-    parser.add_argument("--features", default="sift", choices=METHODS)
-    parser.add_argument("--max-keypoints", type=int, default=1024)
-    parser.add_argument(
-        "--long-side", type=int, default=640, help="images resized to this long side (0: as stored)"
-    )
-    parser.add_argument(
-        "--neighbours",
-        type=int,
-        default=7,
-        metavar="k",
-        help="temporal neighbours per frame (window size - 1); retrieval neighbours with --pairs retrieval",
-    )
-    parser.add_argument("--pairs", default="temporal", choices=PAIR_MODES)
-    parser.add_argument(
-        "--retrieval",
-        type=int,
-        default=0,
-        metavar="r",
-        help="extra retrieval neighbours per frame with --pairs temporal",
-    )
-    parser.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio test")
-    parser.add_argument("--min-inliers", type=int, default=15, help="fewer verified inliers: not an edge")
-    parser.add_argument("--ransac", default="magsac", choices=("magsac", "ransac"))
-    parser.add_argument(
-        "--no-intrinsics", action="store_true", help="fundamental matrix even when K is known"
-    )
-    parser.add_argument(
-        "--two-view", action="store_true", help="initialise edges with the two-view relative pose"
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def run(args: argparse.Namespace) -> int:
-    from transcamp.datasets import load_dataset
-
-    settings = GraphSettings(
-        features=args.features,
-        max_keypoints=args.max_keypoints,
-        long_side=args.long_side or None,
-        ratio=args.ratio,
-        min_inliers=args.min_inliers,
-        ransac=args.ransac,
-        use_intrinsics=not args.no_intrinsics,
-        two_view=args.two_view,
-    )
-    ds = load_dataset(args.format, args.root, scene=args.scene, split_every=args.split_every)
-    frames = ds.frames if args.split == "all" else ds.split(args.split)
-    cache = prepare_frames(
-        frames,
-        args.cache,
-        settings,
-        pairs=args.pairs,
-        k=args.neighbours,
-        r=args.retrieval,
-        progress=not args.quiet,
-    )
-    print(format_stats(cache.summary))
-    print(f"statistics written to {cache.match_dir / 'stats.json'}")
-    return 0

@@ -7,16 +7,21 @@ import pytest
 import torch
 from helpers import tiny_overrides
 
-from transcamp import train as T
+from transcamp.config import cache_root, load_config
+from transcamp.data import load_parts
 from transcamp.embeddings import FeatureStore, cache_key, compute_embeddings
 from transcamp.errors import TransCampError
-from transcamp.inference import Run, load_run, predict_frames
+from transcamp.model.build import build_network, model_config
+from transcamp.predict import predict_frames
+from transcamp.runs import Run, load_run
+from transcamp.training.loop import train
+from transcamp.training.state import seed_everything
 
 
 @pytest.fixture(scope="module")
 def part(synth_scene):
-    cfg = T.load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache"))
-    return cfg, T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False)[0]
+    cfg = load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache"))
+    return cfg, load_parts(cfg, cache_root(cfg), "cpu", progress=False)[0]
 
 
 class ConstantModel(torch.nn.Module):
@@ -57,8 +62,8 @@ def test_predict_frames_every_frame_once_in_world_units(part):
 
 def test_predict_frames_unit_quaternions_and_errors(part):
     cfg, p = part
-    T.seed_everything(0)
-    model = T.build_network("transcamp", T.model_config(cfg), p.test_feats.shape[-1])
+    seed_everything(0)
+    model = build_network("transcamp", model_config(cfg), p.test_feats.shape[-1])
     q, t, extras = predict_frames(model, p.test, p.graph, p.test_feats, p.normalizer, window_size=4, skip=2)
     assert np.allclose(np.linalg.norm(q, axis=1), 1) and (q[:, 0] >= 0).all() and np.isfinite(t).all()
     assert all(np.all(np.diff(w) == 2) for w in extras["windows"] if len(w) > 1)
@@ -67,15 +72,15 @@ def test_predict_frames_unit_quaternions_and_errors(part):
 
 
 def test_load_run_round_trip(synth_scene, tmp_path):
-    cfg = T.load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache"))
-    result = T.train(cfg, tmp_path / "run", progress=False)
+    cfg = load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache"))
+    result = train(cfg, tmp_path / "run", progress=False)
     run = load_run(tmp_path / "run")
     assert isinstance(run, Run)
     assert run.variant == "transcamp" and run.step == 6 and run.window_size == 4 and run.skip == 1
     assert run.config["model"]["hidden_dim"] == 16 and run.feature_dim == result.model.cfg.input_dim
     for k, v in result.model.state_dict().items():
         assert torch.equal(v, run.model.state_dict()[k])
-    p = T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False)[0]
+    p = load_parts(cfg, cache_root(cfg), "cpu", progress=False)[0]
     q, t, _ = run.predict(p.test, progress=False)
     from transcamp.metrics import pose_errors
 
@@ -88,11 +93,11 @@ def test_load_run_round_trip(synth_scene, tmp_path):
 
 
 def test_retrieval_run_returns_training_poses(synth_scene, tmp_path):
-    cfg = T.load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache",
+    cfg = load_config("synth", tiny_overrides(synth_scene, synth_scene.parent / "train-cache",
                                                 "model.variant=retrieval"))
-    T.train(cfg, tmp_path / "ret", progress=False)
+    train(cfg, tmp_path / "ret", progress=False)
     run = load_run(tmp_path / "ret")
-    p = T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False, need_graph=False)[0]
+    p = load_parts(cfg, cache_root(cfg), "cpu", progress=False, need_graph=False)[0]
     q, t, extras = run.predict(p.train, progress=False)
     assert np.allclose(t, np.stack([f.t for f in p.train]), atol=1e-5)
     assert (extras["retrieved"] == np.arange(len(p.train))).all()

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from transcamp.features import extract_file
-from transcamp.matching import invert_rel, match_pair, mutual_ratio_matches
+from transcamp.graph.features import extract_file
+from transcamp.graph.matching import invert_rel, match_pair, mutual_ratio_matches
 from transcamp.poses import quat_to_matrix
 
 LONG, NKP = 320, 512
@@ -150,7 +150,7 @@ def test_ransac_failure_is_a_non_edge_not_a_crash(kitti, monkeypatch):
     """USAC raises cv2.error ('!model.empty()') on some degenerate pairs: that pair is a non-edge."""
     import cv2
 
-    import transcamp.matching as matching
+    import transcamp.graph.matching as matching
 
     def failing(*args, **kwargs):
         raise cv2.error("model.empty()")

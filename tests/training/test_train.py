@@ -11,8 +11,13 @@ import torch
 import yaml
 from helpers import tiny_overrides
 
-from transcamp import train as T
+from transcamp.config import CONFIG_DIR, cache_root, load_config
+from transcamp.data import load_parts
 from transcamp.errors import TransCampError
+from transcamp.model.build import build_network, model_config
+from transcamp.training.loop import train
+from transcamp.training.optim import geometric_lr_factor
+from transcamp.training.state import seed_everything
 
 
 @pytest.fixture(scope="module")
@@ -29,19 +34,19 @@ def state_equal(a: dict, b: dict) -> bool:
 
 
 def test_packaged_configs_load_and_validate():
-    names = sorted(p.stem for p in T.CONFIG_DIR.glob("*.yaml"))
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
     assert names == ["7scenes", "cambridge", "fox", "kitti", "robotcar", "synth"]
     for name in names:
-        cfg = T.load_config(name, ["data.root=/somewhere"])
+        cfg = load_config(name, ["data.root=/somewhere"])
         assert cfg["model"]["variant"] == "transcamp"
-        T.model_config(cfg)
-    paper = T.load_config("7scenes", ["data.root=/x"])
+        model_config(cfg)
+    paper = load_config("7scenes", ["data.root=/x"])
     assert paper["optim"]["name"] == "sgd"
     assert (paper["optim"]["lr_start"], paper["optim"]["lr_end"]) == (1e-3, 1e-5)
 
 
 def test_set_overrides_types_and_nesting(tmp_path):
-    cfg = T.load_config("synth", ["train.steps=12", "optim.lr_start=2e-3", "model.hidden_dim=32",
+    cfg = load_config("synth", ["train.steps=12", "optim.lr_start=2e-3", "model.hidden_dim=32",
                                   "data.root=/data/x", "train.amp=true", "graph.neighbours=null"])
     assert cfg["train"]["steps"] == 12 and cfg["optim"]["lr_start"] == 2e-3
     assert cfg["model"]["hidden_dim"] == 32 and cfg["data"]["root"] == "/data/x"
@@ -49,7 +54,7 @@ def test_set_overrides_types_and_nesting(tmp_path):
     several = tmp_path / "several.yaml"
     several.write_text(yaml.safe_dump({"data": [{"format": "7scenes", "root": "/a"},
                                                 {"format": "scannet", "root": "/b", "scene": "s0"}]}))
-    cfg = T.load_config(several, ["data.1.scene=s1"])
+    cfg = load_config(several, ["data.1.scene=s1"])
     assert [d["root"] for d in cfg["data"]] == ["/a", "/b"] and cfg["data"][1]["scene"] == "s1"
     assert cfg["data"][0]["split_every"] is None
 
@@ -65,7 +70,7 @@ def test_set_overrides_types_and_nesting(tmp_path):
 ])
 def test_bad_overrides_are_clear_errors(override, words):
     with pytest.raises(TransCampError) as err:
-        T.load_config("synth", ["data.root=/x", override])
+        load_config("synth", ["data.root=/x", override])
     for word in words:
         assert word in str(err.value)
 
@@ -74,20 +79,20 @@ def test_bad_config_file_keys(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("data:\n  format: 7scenes\n  root: /x\ntrain:\n  stepss: 3\n")
     with pytest.raises(TransCampError, match=r"bad\.yaml.*stepss"):
-        T.load_config(path)
+        load_config(path)
     path.write_text("data: [1, 2\n")
     with pytest.raises(TransCampError, match="invalid YAML"):
-        T.load_config(path)
+        load_config(path)
     with pytest.raises(TransCampError, match="no such file"):
-        T.load_config(tmp_path / "missing.yaml")
+        load_config(tmp_path / "missing.yaml")
     with pytest.raises(TransCampError, match="data.*root"):
-        T.load_config("synth", ["data.root=null"])
+        load_config("synth", ["data.root=null"])
     with pytest.raises(TransCampError, match="backbone section"):
-        T.model_config(T.load_config("synth", ["data.root=/x", "model.backbone=resnet18"]))
+        model_config(load_config("synth", ["data.root=/x", "model.backbone=resnet18"]))
 
 
 def test_geometric_schedule():
-    lrs = [T.geometric_lr_factor(s, 5, 1e-3, 1e-5) * 1e-3 for s in range(5)]
+    lrs = [geometric_lr_factor(s, 5, 1e-3, 1e-5) * 1e-3 for s in range(5)]
     assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5)
     ratios = np.array(lrs[1:]) / np.array(lrs[:-1])
     assert np.allclose(ratios, ratios[0])
@@ -98,12 +103,12 @@ def test_geometric_schedule():
 
 def test_resume_is_exact(scene, tmp_path):
     root, cache = scene
-    cfg = T.load_config("synth", tiny_overrides(root, cache, "train.steps=6", "train.seed=3"))
-    full = T.train(cfg, tmp_path / "full", progress=False)
-    T.train(cfg, tmp_path / "cut", max_steps=3, progress=False)
+    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=6", "train.seed=3"))
+    full = train(cfg, tmp_path / "full", progress=False)
+    train(cfg, tmp_path / "cut", max_steps=3, progress=False)
     first = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)
     assert first["step"] == 3
-    resumed = T.train(T.load_config(tmp_path / "cut" / "config.yaml"), tmp_path / "cut", resume=True,
+    resumed = train(load_config(tmp_path / "cut" / "config.yaml"), tmp_path / "cut", resume=True,
                       progress=False)
     assert full.step == resumed.step == 6
     assert state_equal(full.model.state_dict(), resumed.model.state_dict())
@@ -123,12 +128,12 @@ def test_resume_is_exact(scene, tmp_path):
 
 def test_run_folder_guards(scene, tmp_path):
     root, cache = scene
-    cfg = T.load_config("synth", tiny_overrides(root, cache, "train.steps=1"))
+    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=1"))
     with pytest.raises(TransCampError, match="--resume.*does not exist"):
-        T.train(cfg, tmp_path / "none", resume=True, progress=False)
-    T.train(cfg, tmp_path / "once", progress=False)
+        train(cfg, tmp_path / "none", resume=True, progress=False)
+    train(cfg, tmp_path / "once", progress=False)
     with pytest.raises(TransCampError, match="already holds a run"):
-        T.train(cfg, tmp_path / "once", progress=False)
+        train(cfg, tmp_path / "once", progress=False)
 
 
 def test_nonfinite_loss_names_step_and_frames(scene, tmp_path, monkeypatch):
@@ -147,9 +152,9 @@ def test_nonfinite_loss_names_step_and_frames(scene, tmp_path, monkeypatch):
         return total, terms
 
     monkeypatch.setattr(GraphLoss, "forward", poisoned)
-    cfg = T.load_config("synth", tiny_overrides(root, cache))
+    cfg = load_config("synth", tiny_overrides(root, cache))
     with pytest.raises(TransCampError) as err:
-        T.train(cfg, tmp_path / "nan", progress=False)
+        train(cfg, tmp_path / "nan", progress=False)
     msg = str(err.value)
     assert "non-finite loss at step 3" in msg and "abs_trans=nan" in msg
     assert "seq-" in msg and "frame-" in msg
@@ -157,18 +162,18 @@ def test_nonfinite_loss_names_step_and_frames(scene, tmp_path, monkeypatch):
 
 def test_init_from_copies_weights_not_optimizer(scene, tmp_path):
     root, cache = scene
-    base = T.load_config("synth", tiny_overrides(root, cache, "train.steps=3"))
-    pre = T.train(base, tmp_path / "pre", progress=False)
+    base = load_config("synth", tiny_overrides(root, cache, "train.steps=3"))
+    pre = train(base, tmp_path / "pre", progress=False)
     tiny_lr = ["train.steps=1", "optim.lr_start=1e-20", "optim.lr_end=1e-20", "optim.name=sgd"]
-    fine = T.train(T.load_config("synth", tiny_overrides(root, cache, *tiny_lr)), tmp_path / "fine",
+    fine = train(load_config("synth", tiny_overrides(root, cache, *tiny_lr)), tmp_path / "fine",
                    init_from=tmp_path / "pre" / "checkpoint.pt", progress=False)
     for k, v in pre.model.state_dict().items():
         assert torch.allclose(v, fine.model.state_dict()[k], atol=1e-12), k
     ckpt = torch.load(tmp_path / "fine" / "checkpoint.pt", weights_only=False)
     assert ckpt["step"] == 1
-    bigger = T.load_config("synth", tiny_overrides(root, cache, "model.hidden_dim=32"))
+    bigger = load_config("synth", tiny_overrides(root, cache, "model.hidden_dim=32"))
     with pytest.raises(TransCampError, match="--init-from.*do not fit"):
-        T.train(bigger, tmp_path / "bad", init_from=tmp_path / "pre", progress=False)
+        train(bigger, tmp_path / "bad", init_from=tmp_path / "pre", progress=False)
 
 
 def test_cli_train_and_errors(scene, tmp_path, capsys):
@@ -190,8 +195,8 @@ def test_cli_train_and_errors(scene, tmp_path, capsys):
 
 def test_retrieval_variant_stores_training_set(scene, tmp_path):
     root, cache = scene
-    cfg = T.load_config("synth", tiny_overrides(root, cache, "model.variant=retrieval"))
-    result = T.train(cfg, tmp_path / "ret", progress=False)
+    cfg = load_config("synth", tiny_overrides(root, cache, "model.variant=retrieval"))
+    result = train(cfg, tmp_path / "ret", progress=False)
     ckpt = torch.load(tmp_path / "ret" / "checkpoint.pt", weights_only=False)
     assert ckpt["variant"] == "retrieval" and ckpt["step"] == 0
     assert ckpt["retrieval"]["descriptors"].shape[0] == ckpt["retrieval"]["q"].shape[0]
@@ -201,17 +206,17 @@ def test_retrieval_variant_stores_training_set(scene, tmp_path):
 @pytest.mark.slow
 def test_training_reduces_heldout_error(scene, tmp_path):
     """A short transcamp run beats the untrained model on the held-out sequence."""
-    from transcamp.inference import predict_frames
     from transcamp.metrics import pose_errors
+    from transcamp.predict import predict_frames
 
     root, cache = scene
-    cfg = T.load_config("synth", [f"data.root={root}", f"cache.dir={cache}", "graph.window=4",
+    cfg = load_config("synth", [f"data.root={root}", f"cache.dir={cache}", "graph.window=4",
                                   "graph.max_keypoints=256", "graph.long_side=200", "train.steps=300",
                                   "train.eval_every=1000", "train.checkpoint_every=1000"])
-    result = T.train(cfg, tmp_path / "learn", progress=False)
-    parts = T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False)
-    T.seed_everything(0)
-    untrained = T.build_network("transcamp", T.model_config(cfg), parts[0].train_feats.shape[-1])
+    result = train(cfg, tmp_path / "learn", progress=False)
+    parts = load_parts(cfg, cache_root(cfg), "cpu", progress=False)
+    seed_everything(0)
+    untrained = build_network("transcamp", model_config(cfg), parts[0].train_feats.shape[-1])
     part = parts[0]
     q, t, _ = predict_frames(untrained, part.test, part.graph, part.test_feats, part.normalizer, 4)
     te0, re0 = pose_errors(q, t, np.stack([f.q for f in part.test]), np.stack([f.t for f in part.test]))

@@ -9,7 +9,8 @@ import pytest
 from transcamp import poses
 from transcamp.datasets import load_dataset, robotcar
 from transcamp.errors import TransCampError
-from transcamp.preprocess import read_rgb
+from transcamp.graph.features import load_gray
+from transcamp.io import demosaic, read_gray, read_rgb
 
 INS_HEADER = ("timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
               "velocity_north,velocity_east,velocity_down,roll,pitch,yaw")
@@ -30,7 +31,7 @@ def mosaic_gbrg(rgb: np.ndarray) -> np.ndarray:
 def test_demosaic_pattern_is_gbrg():
     rgb = np.empty((16, 20, 3), np.uint8)
     rgb[:] = RGB
-    out = robotcar.demosaic(mosaic_gbrg(rgb))
+    out = demosaic(mosaic_gbrg(rgb))
     assert out.shape == (16, 20, 3)
     assert np.abs(out[2:-2, 2:-2].astype(int) - RGB).max() <= 1
     wrong = cv2.cvtColor(mosaic_gbrg(rgb), cv2.COLOR_BayerGB2RGB)  # the other reading of "GB"
@@ -78,6 +79,16 @@ def test_loop_split_and_interpolation(loop):
     assert np.allclose(R[:, 0], [-np.sin(yaw), np.cos(yaw), 0], atol=1e-9)  # camera x = right
     image = read_rgb(f.image)  # Bayer PNG demosaiced on load
     assert image.shape == (6, 8, 3) and np.abs(image[2:-2, 2:-2].astype(int) - RGB).max() <= 1
+
+
+def test_local_features_see_the_demosaiced_image(loop):
+    """SIFT reads the same pixels as the CNN: the grey of the demosaiced image, not the raw mosaic."""
+    f = load_dataset("robotcar", loop, scene="loop").split("train")[2]
+    raw = cv2.imread(str(f.image), cv2.IMREAD_UNCHANGED)
+    expected = cv2.cvtColor(read_rgb(f.image), cv2.COLOR_RGB2GRAY)
+    gray, scale = load_gray(f.image, long_side=None)
+    assert np.array_equal(read_gray(f.image), expected) and np.array_equal(gray, expected) and scale == (1.0, 1.0)
+    assert not np.array_equal(gray, raw)  # the mosaic alternates G, B, R: a different image
 
 
 def test_missing_traversal_and_bad_ins(loop):

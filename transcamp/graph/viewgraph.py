@@ -19,10 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from transcamp.errors import TransCampError
-from transcamp.features import Keypoints, normalize_xy
-from transcamp.matching import PairMatch, invert_rel
+from transcamp.graph.features import Keypoints, normalize_xy
+from transcamp.graph.matching import PairMatch, invert_rel, match_pair
 
 FIELDS = ("scores", "edge_mask", "corr", "corr_mask", "rel_init", "num_inliers")
 
@@ -116,7 +117,6 @@ def graph_from_keypoints(
     keypoints: list[Keypoints], kc: int = 32, names: list[str] | None = None, **match_kwargs
 ) -> ViewGraph:
     """Match every pair of a window directly (no cache); ``match_kwargs`` go to ``match_pair``."""
-    from transcamp.matching import match_pair
 
     matches = {
         (i, j): match_pair(keypoints[i], keypoints[j], **match_kwargs)
@@ -133,7 +133,6 @@ def collate(graphs: list[ViewGraph]) -> dict:
     ``corr [B,N,N,Kc,4]`` float32, ``corr_mask [B,N,N,Kc]`` bool, ``rel_init [B,N,N,7]`` float32,
     ``num_inliers [B,N,N]`` int32.
     """
-    import torch
 
     if not graphs:
         raise TransCampError("collate: empty list of graphs")

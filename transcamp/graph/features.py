@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from transcamp.errors import TransCampError
+from transcamp.io import read_gray
 
 METHODS = ("sift", "orb")
 
@@ -68,10 +69,7 @@ def load_gray(path: str | Path, long_side: int | None = 640) -> tuple[np.ndarray
 
     Returns ``(gray uint8 HxW, (sx, sy))`` with ``s`` = original pixels per returned pixel.
     """
-    path = Path(path)
-    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if gray is None:
-        raise TransCampError(f"{path}: cannot read image (missing or not an image)")
+    gray = read_gray(path)
     h, w = gray.shape
     if long_side and max(h, w) > long_side:
         f = long_side / max(h, w)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import random_batch
 
 from transcamp.errors import TransCampError
 from transcamp.model import VARIANTS, ModelConfig, TransCamP, build_model
@@ -12,43 +13,6 @@ from transcamp.poses import relative_qt
 C = 24
 
 
-def random_batch(sizes=(5, 3), N=None, C=C, Kc=6, seed=0, components=None):
-    """Padded batch of random windows; ``components`` (list of node groups) fixes the edges."""
-    g = torch.Generator().manual_seed(seed)
-    B = len(sizes)
-    N = N or max(sizes)
-    node_mask = torch.zeros(B, N, dtype=torch.bool)
-    for b, n in enumerate(sizes):
-        node_mask[b, :n] = True
-    pair = node_mask[:, :, None] & node_mask[:, None, :]
-    if components is None:
-        s = torch.rand(B, N, N, generator=g)
-        s = (s + s.transpose(1, 2)) / 2
-        edge = s > 0.35
-    else:
-        edge = torch.zeros(B, N, N, dtype=torch.bool)
-        for comp in components:
-            for i in comp:
-                for j in comp:
-                    edge[:, i, j] = True
-        s = torch.rand(B, N, N, generator=g)
-        s = (s + s.transpose(1, 2)) / 2
-    eye = torch.eye(N, dtype=torch.bool)
-    edge = (edge | eye) & pair
-    adj = torch.where(eye, torch.ones_like(s), 0.2 + 0.8 * s) * edge
-    rel = torch.zeros(B, N, N, 7)
-    rel[..., 0] = 1
-    q = torch.nn.functional.normalize(torch.randn(B, N, 4, generator=g), dim=-1)
-    q = q * torch.sign(q[..., :1])
-    corr_mask = (torch.rand(B, N, N, Kc, generator=g) > 0.3) & edge[..., None] & ~eye[..., None]
-    return {
-        "features": torch.randn(B, N, C, generator=g) * node_mask[..., None],
-        "node_mask": node_mask, "adj": adj, "edge_mask": edge, "rel_init": rel,
-        "order": torch.arange(N).expand(B, N).clone(),
-        "corr": (torch.rand(B, N, N, Kc, 4, generator=g) * 2 - 1) * corr_mask[..., None],
-        "corr_mask": corr_mask,
-        "q_gt": q, "t_gt": torch.randn(B, N, 3, generator=g),
-    }
 
 
 def small_model(variant="transcamp", **kw):

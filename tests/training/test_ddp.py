@@ -25,9 +25,10 @@ def _worker(rank: int, world: int, port: int, overrides: list[str], run_dir: str
     torch.set_num_threads(1)
     import torch.distributed as dist
 
-    from transcamp import train as T
+    from transcamp.config import load_config
+    from transcamp.training.loop import train
 
-    result = T.train(T.load_config("synth", overrides), run_dir, progress=False)
+    result = train(load_config("synth", overrides), run_dir, progress=False)
     torch.save({"state": result.model.state_dict(), "step": result.step}, Path(out_dir) / f"rank{rank}.pt")
     dist.destroy_process_group()
 
@@ -36,11 +37,12 @@ def _worker(rank: int, world: int, port: int, overrides: list[str], run_dir: str
 def test_ddp_two_cpu_processes(synth_scene, tmp_path, steps, extra):
     """Both ranks end with the same weights (with a fine-tuned backbone too: its gradients are
     synchronised like the rest)."""
-    from transcamp import train as T
+    from transcamp.config import cache_root, load_config
+    from transcamp.data import load_parts
 
     overrides = tiny_overrides(synth_scene, synth_scene.parent / "train-cache", *extra, steps=steps)
-    cfg = T.load_config("synth", overrides)
-    T.load_parts(cfg, T.resolve_cache_dir(cfg), "cpu", progress=False)  # warm the caches once
+    cfg = load_config("synth", overrides)
+    load_parts(cfg, cache_root(cfg), "cpu", progress=False)  # warm the caches once
     run_dir = tmp_path / "ddp"
     mp.spawn(_worker, args=(2, _free_port(), overrides, str(run_dir), str(tmp_path)), nprocs=2, join=True)
     a = torch.load(tmp_path / "rank0.pt", weights_only=False)

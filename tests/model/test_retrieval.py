@@ -26,13 +26,22 @@ def test_training_descriptors_return_their_own_poses():
     assert idx.tolist() == [5] and sim.item() > 0.99
 
 
-def test_numpy_input_save_load(tmp_path):
+def test_numpy_input_state_round_trip(tmp_path):
     d, q, t = _index()
     loc = RetrievalLocalizer(d.numpy(), q.numpy(), t.numpy())
-    loc.save(tmp_path / "index.pt")
-    again = RetrievalLocalizer.load(tmp_path / "index.pt")
+    torch.save(loc.state(), tmp_path / "index.pt")
+    again = RetrievalLocalizer.from_state(torch.load(tmp_path / "index.pt", weights_only=True))
     assert torch.equal(again.predict(d[:3])[1], t[:3])
     assert isinstance(np.asarray(again.predict(d[:1])[0]), np.ndarray)
+
+
+def test_answers_the_networks_batch_interface():
+    """``forward(batch)``: world-unit poses of the nearest training image for every node."""
+    d, q, t = _index()
+    loc = RetrievalLocalizer(d, q, t)
+    out = loc({"features": torch.stack([d[[4, 7]], d[[1, 1]]])})
+    assert out["retrieved"].tolist() == [[4, 7], [1, 1]]
+    assert torch.equal(out["q"][0, 1], q[7]) and torch.equal(out["t_world"][1, 0], t[1]) and "t" not in out
 
 
 def test_errors(tmp_path):
@@ -41,5 +50,5 @@ def test_errors(tmp_path):
         RetrievalLocalizer(d, q[:3], t)
     with pytest.raises(TransCampError):
         RetrievalLocalizer(d, q, t).predict(torch.zeros(2, 5))
-    with pytest.raises(TransCampError):
-        RetrievalLocalizer.load(tmp_path / "none.pt")
+    with pytest.raises(TransCampError, match="descriptors, q and t"):
+        RetrievalLocalizer.from_state({"q": q})

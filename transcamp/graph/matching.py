@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from transcamp.errors import TransCampError
-from transcamp.features import Keypoints
+from transcamp.graph.features import Keypoints
+from transcamp.poses import matrix_to_quat, quat_to_matrix
 
 IDENTITY7 = np.array([1, 0, 0, 0, 0, 0, 0], dtype=np.float32)
 
@@ -69,7 +70,6 @@ class PairMatch:
 
 def invert_rel(rel: np.ndarray) -> np.ndarray:
     """Inverse of a 7-d relative pose (q conjugated, t -> -R^T t)."""
-    from transcamp.poses import quat_to_matrix
 
     rel = np.asarray(rel, dtype=np.float64)
     q = rel[:4] * np.array([1, -1, -1, -1])
@@ -186,7 +186,6 @@ def match_pair(
         return empty_match(n, len(pairs))
     if use_e and two_view and E is not None:
         _, R, t, _ = cv2.recoverPose(E, n_i[inl], n_j[inl], np.eye(3))
-        from transcamp.poses import matrix_to_quat
 
         R_ij = R.T
         t_ij = -R.T @ t.ravel()

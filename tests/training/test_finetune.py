@@ -8,17 +8,21 @@ import pytest
 import torch
 from helpers import assert_localize_matches_eval, tiny_overrides
 
-from transcamp import train as T
+from transcamp.config import load_config
+from transcamp.data import image_source
 from transcamp.errors import TransCampError
-from transcamp.inference import load_run, predict_frames
 from transcamp.model import build_backbone, build_model
+from transcamp.predict import predict_frames
 from transcamp.preprocess import FrameImages
+from transcamp.runs import load_run
+from transcamp.training.loop import train
+from transcamp.training.optim import build_optimizer, build_scheduler, param_groups
 
 STEPS = 4
 
 
 def _cfg(root, cache, mode, *extra):
-    return T.load_config("synth", tiny_overrides(root, cache, f"backbone.freeze={mode}", "backbone.augment_copies=2",
+    return load_config("synth", tiny_overrides(root, cache, f"backbone.freeze={mode}", "backbone.augment_copies=2",
                                                  "optim.name=adam", "optim.lr_start=1e-3", "train.seed=5", *extra,
                                                  steps=STEPS))
 
@@ -28,10 +32,10 @@ def runs(synth_scene, tmp_path_factory):
     """One uninterrupted fine-tuning run per freeze mode, and a partial one cut in two and resumed."""
     cache = synth_scene.parent / "finetune-cache"
     out = tmp_path_factory.mktemp("finetune")
-    result = {mode: T.train(_cfg(synth_scene, cache, mode), out / mode, progress=False) for mode in ("partial", "none")}
+    result = {mode: train(_cfg(synth_scene, cache, mode), out / mode, progress=False) for mode in ("partial", "none")}
     cut = out / "cut"
-    T.train(_cfg(synth_scene, cache, "partial"), cut, max_steps=2, progress=False)
-    resumed = T.train(T.load_config(cut / "config.yaml"), cut, resume=True, progress=False)
+    train(_cfg(synth_scene, cache, "partial"), cut, max_steps=2, progress=False)
+    resumed = train(load_config(cut / "config.yaml"), cut, resume=True, progress=False)
     return synth_scene, cache, result, resumed
 
 
@@ -54,7 +58,7 @@ def test_batchnorm_keeps_imagenet_statistics_unless_asked(runs, synth_scene, tmp
     ref = dict(build_backbone("efficientnet_lite0", "imagenet", "all").named_buffers())
     own = dict(runs[2]["none"].model.backbone.named_buffers())
     assert torch.equal(own["body._bn1.running_mean"], ref["body._bn1.running_mean"])
-    res = T.train(_cfg(synth_scene, runs[1], "partial", "backbone.train_bn=true", "train.steps=1"), tmp_path / "bn",
+    res = train(_cfg(synth_scene, runs[1], "partial", "backbone.train_bn=true", "train.steps=1"), tmp_path / "bn",
                   progress=False)
     moved = dict(res.model.backbone.named_buffers())
     assert not torch.equal(moved["body._bn1.running_mean"], ref["body._bn1.running_mean"])
@@ -87,7 +91,7 @@ def test_reloaded_run_predicts_from_images_like_the_trained_model(runs):
     emb = run.embeddings(frames, cache_dir=cache, progress=False)
     graph = run.graph_cache(frames, cache_dir=cache, progress=False)
     q2, t2, _ = predict_frames(res.model.eval(), frames, graph, emb, run.normalizer, run.window_size,
-                               images=T.image_source(run.config))
+                               images=image_source(run.config))
     assert np.allclose(q, q2, atol=1e-5) and np.allclose(t, t2, atol=1e-5)
     with pytest.raises(TransCampError, match="needs the frames' images"):
         predict_frames(run.model, frames, graph, emb, run.normalizer, run.window_size)
@@ -146,12 +150,12 @@ def test_padded_images_never_reach_the_backbone_or_real_nodes():
 def test_backbone_learning_rate_scale(runs):
     root, cache, _, _ = runs
     model = build_model("posenet", backbone="efficientnet_lite0", freeze="partial", hidden_dim=16, heads=2)
-    groups = T.param_groups(model, 0.1)
+    groups = param_groups(model, 0.1)
     assert len(groups) == 2 and all(p.requires_grad for g in groups for p in g["params"])
-    opt = T.build_optimizer(groups, {"name": "sgd", "lr_start": 1e-3, "weight_decay": 0.0, "momentum": 0.9,
+    opt = build_optimizer(groups, {"name": "sgd", "lr_start": 1e-3, "weight_decay": 0.0, "momentum": 0.9,
                                      "nesterov": False})
     assert [g["lr"] for g in opt.param_groups] == pytest.approx([1e-3, 1e-4])
-    sched = T.build_scheduler(opt, T.load_config("synth", [f"data.root={root}", "train.steps=3"]))
+    sched = build_scheduler(opt, load_config("synth", [f"data.root={root}", "train.steps=3"]))
     opt.step()
     sched.step()
     sched.step()
@@ -178,16 +182,16 @@ def test_export_of_a_fine_tuned_run_needs_and_uses_its_backbone(runs, tmp_path):
 ])
 def test_bad_fine_tuning_settings(override, words):
     with pytest.raises(TransCampError, match=words):
-        T.load_config("synth", ["data.root=/x", override])
+        load_config("synth", ["data.root=/x", override])
 
 
 def test_cpu_mixed_precision_trains_and_float16_is_refused(synth_scene, tmp_path):
     cache = synth_scene.parent / "finetune-cache"
-    res = T.train(T.load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", steps=2)),
+    res = train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", steps=2)),
                   tmp_path / "amp", progress=False)
     assert res.step == 2 and all(torch.isfinite(p).all() for p in res.model.parameters())
     with pytest.raises(TransCampError, match="bfloat16"):
-        T.train(T.load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true",
+        train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true",
                                                       "train.amp_dtype=float16", steps=1)),
                 tmp_path / "fp16", progress=False)
 
@@ -195,7 +199,7 @@ def test_cpu_mixed_precision_trains_and_float16_is_refused(synth_scene, tmp_path
 def test_tensorboard_events_are_written(synth_scene, tmp_path):
     pytest.importorskip("tensorboard")
     cache = synth_scene.parent / "finetune-cache"
-    T.train(T.load_config("synth", tiny_overrides(synth_scene, cache, steps=2)), tmp_path / "tb", progress=False)
+    train(load_config("synth", tiny_overrides(synth_scene, cache, steps=2)), tmp_path / "tb", progress=False)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(tmp_path / "tb" / "tensorboard"))

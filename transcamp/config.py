@@ -1,0 +1,378 @@
+"""Run configuration: the defaults of every key, YAML files, ``--set`` overrides and validation;
+the model variants and the traits the stages ask of them.
+
+A config is plain data (nested dicts of numbers, strings, booleans and lists): the defaults below,
+updated by a YAML file (a path or a packaged name, ``transcamp/configs/*.yaml``), then by
+``--set section.key=value`` overrides, then validated. Every other module reads its settings from
+the resolved config; none keeps defaults of its own.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from transcamp.errors import TransCampError
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+# The network variants (paper Table 4 and the PoseNet floor) and the retrieval baseline.
+NETWORK_VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet")
+VARIANTS = NETWORK_VARIANTS + ("retrieval",)
+# Variants that regress each image alone: no view graph, windows of one frame.
+SINGLE_IMAGE_VARIANTS = ("posenet", "retrieval")
+OPTIMIZERS = ("sgd", "adam", "adamw")
+FREEZE_MODES = ("all", "partial", "none")
+
+DEFAULTS: dict[str, Any] = {
+    "data": {
+        "format": "7scenes",
+        "root": None,
+        "scene": None,
+        "split_every": None,
+    },
+    "cache": {"dir": None},
+    "backbone": {
+        "name": "efficientnet_lite0",
+        "weights": "imagenet",
+        "short_side": 256,
+        "batch_size": 16,
+        "augment_copies": 0,
+        "freeze": "all",
+        "lr_scale": 1.0,
+        "train_bn": False,
+    },
+    "graph": {
+        "window": 8,
+        "skip": 1,
+        "unordered": False,
+        "pairs": "temporal",
+        "neighbours": None,
+        "retrieval_pairs": 0,
+        "features": "sift",
+        "max_keypoints": 1024,
+        "long_side": 640,
+        "ratio": 0.8,
+        "min_inliers": 15,
+        "ransac": "magsac",
+        "threshold": 1.0,
+        "use_intrinsics": True,
+        "two_view": False,
+        "corr_per_edge": 32,
+        "n_ref": None,
+    },
+    "model": {"variant": "transcamp"},
+    "loss": {
+        "alpha": 1.0,
+        "alpha_t": 1.0,
+        "beta": 1.0,
+        "beta_t": 1.0,
+        "rho": "huber",
+        "rot_distance": "geodesic",
+        "edge_supervision": "consistency",
+        "huber_delta": 1.0,
+    },
+    "optim": {
+        "name": "sgd",
+        "lr_start": 1.0e-3,
+        "lr_end": 1.0e-5,
+        "momentum": 0.9,
+        "nesterov": False,
+        "weight_decay": 0.0,
+        "grad_clip": None,
+    },
+    "train": {
+        "steps": 2000,
+        "batch": 8,
+        "windows_per_epoch": None,
+        "eval_every": 500,
+        "checkpoint_every": 500,
+        "log_every": 10,
+        "seed": 0,
+        "amp": False,
+        "amp_dtype": "bfloat16",
+        "device": "auto",
+        "threads": None,
+    },
+    # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
+    # pixel thresholds are in feature-image pixels (graph.long_side)
+    "refine": {
+        "map_neighbours": 6,        # training views each training view is matched with for the map (by pose)
+        "map_view_angle": 60.0,     # max angle [deg] between optical axes of map pairs and query views
+        "map_max_error": 4.0,       # max reprojection error [px] of a map observation
+        "min_parallax_deg": 1.5,    # min triangulation angle of a map point
+        "min_track": 2,             # min observations of a map point
+        "views": 5,                 # training views matched with each query (nearest to its prior pose)
+        "view_angle": 60.0,         # max angle [deg] between the prior's optical axis and a view's
+        "threshold": 4.0,           # LO-RANSAC reprojection threshold [px]
+        "min_inliers": 30,          # accept a pose with at least this many 2D-3D inliers ...
+        "min_inlier_ratio": 0.2,    # ... and this share of the 2D-3D matches
+        "max_shift": None,          # ... and its centre at most this far from the prior (world units) ...
+        "max_shift_extent": 0.25,   # ... default: this share of the training cameras' extent (diagonal)
+        "max_rotation_deg": 30.0,   # ... and its rotation at most this far from the prior
+        "window": True,             # joint refinement of each prediction window
+        "window_min_inliers": 15,   # 2D-3D inliers (own + via neighbours) to rescue a frame in its window
+        "window_iterations": 10,    # Gauss-Newton iterations of the window adjustment
+        "window_max_change": 3.0,   # max change [px, median reprojection] the window adjustment may cost a frame
+        "ransac_iterations": 10000,
+        "seed": 0,
+    },
+}
+
+
+DATA_KEYS = set(DEFAULTS["data"])
+
+BOOLEAN_KEYS = (("backbone", "train_bn"), ("graph", "unordered"), ("graph", "use_intrinsics"), ("graph", "two_view"),
+                ("optim", "nesterov"), ("train", "amp"))
+
+
+# --------------------------------------------------------------------------- variant traits
+
+
+def needs_graph(variant: str) -> bool:
+    """Whether a variant reads view graphs (every network but PoseNet; not retrieval)."""
+    return variant not in SINGLE_IMAGE_VARIANTS
+
+
+def window_size(cfg: dict) -> int:
+    """Frames per window at test time: ``graph.window``, 1 for single-image variants."""
+    return 1 if not needs_graph(cfg["model"]["variant"]) else int(cfg["graph"]["window"])
+
+
+def trains_backbone(backbone_cfg: dict) -> bool:
+    """Whether a backbone section fine-tunes (``freeze`` partial or none)."""
+    return backbone_cfg.get("freeze", "all") != "all"
+
+
+def fine_tunes(cfg: dict) -> bool:
+    """Whether the run trains (part of) its backbone: images go through the model, not cached features."""
+    return trains_backbone(cfg["backbone"]) and cfg["model"]["variant"] != "retrieval"
+
+
+def data_sections(cfg: dict) -> list[dict]:
+    """The ``data`` section as a list (a config may train on several datasets at once)."""
+    return cfg["data"] if isinstance(cfg["data"], list) else [cfg["data"]]
+
+
+def cache_root(cfg: dict) -> Path:
+    """Where the caches go: ``cache.dir``, else ``$TRANSCAMP_CACHE``, else ``~/.cache/transcamp`` (shared by runs)."""
+    if cfg.get("cache", {}).get("dir"):
+        return Path(cfg["cache"]["dir"]).expanduser()
+    if os.environ.get("TRANSCAMP_CACHE"):
+        return Path(os.environ["TRANSCAMP_CACHE"]).expanduser()
+    return Path.home() / ".cache" / "transcamp"
+
+
+# --------------------------------------------------------------------------- loading
+
+def _merge(base: dict, update: dict, where: str, free_form: bool = False) -> dict:
+    """Deep-merge ``update`` into a copy of ``base``; unknown keys are errors naming ``where``."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if key not in base and not free_form:
+            known = ", ".join(sorted(base))
+            raise TransCampError(f"{where}: unknown config key {key!r} (known: {known})")
+        if isinstance(base.get(key), dict) and key != "data":
+            if not isinstance(value, dict):
+                raise TransCampError(f"{where}: {key!r} must be a mapping, got {value!r}")
+            out[key] = _merge(base[key], value, f"{where}: {key}", free_form=free_form or key == "model")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _merge_data(value: Any, where: str) -> dict | list[dict]:
+    """``data`` as one section or a list of sections, each completed with the defaults."""
+    items = value if isinstance(value, list) else [value]
+    if not items:
+        raise TransCampError(f"{where}: data: the list of datasets is empty")
+    out = []
+    for i, item in enumerate(items):
+        label = f"{where}: data" + (f"[{i}]" if isinstance(value, list) else "")
+        if not isinstance(item, dict):
+            raise TransCampError(f"{label} must be a mapping (format, root, scene, split_every)")
+        out.append(_merge(DEFAULTS["data"], item, label))
+    return out if isinstance(value, list) else out[0]
+
+
+_SCI = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+$")
+
+
+def _numbers(node: Any) -> Any:
+    """YAML 1.1 reads ``1e-3`` as a string: turn such strings into floats (all sections but data)."""
+    if isinstance(node, dict):
+        return {k: (v if k == "data" else _numbers(v)) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_numbers(v) for v in node]
+    if isinstance(node, str) and _SCI.match(node.strip()):
+        return float(node)
+    return node
+
+
+def find_config(spec: str | Path) -> Path:
+    """A config file: a path, or the name of a packaged config (``synth`` / ``synth.yaml``)."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    name = path.name if path.suffix in (".yaml", ".yml") else f"{path.name}.yaml"
+    packaged = CONFIG_DIR / name
+    if packaged.is_file() and (len(path.parts) == 1):
+        return packaged
+    avail = ", ".join(sorted(p.name for p in CONFIG_DIR.glob("*.yaml")))
+    raise TransCampError(f"--config: no such file {spec!r} (packaged configs: {avail})")
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise TransCampError(f"{path}: invalid YAML: {exc}") from exc
+    except OSError as exc:
+        raise TransCampError(f"{path}: cannot read: {exc}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise TransCampError(f"{path}: a config must be a mapping of sections")
+    return data
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``a.b=c`` -> (["a", "b"], value parsed as YAML: numbers, booleans, null, lists)."""
+    if "=" not in text:
+        raise TransCampError(f"--set {text!r}: expected KEY=VALUE, e.g. --set train.steps=100")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".")]
+    if not key.strip() or any(not p for p in parts):
+        raise TransCampError(f"--set {text!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        raise TransCampError(f"--set {text!r}: cannot parse value: {exc}") from exc
+    if isinstance(value, str) and (value.lower() in ("nan", "inf", "-inf") or _SCI.match(value.strip())):
+        value = float(value)
+    return parts, value
+
+
+def apply_override(cfg: dict, text: str) -> dict:
+    """Set one ``a.b=c`` override in ``cfg`` (checked against the known keys)."""
+    parts, value = parse_override(text)
+    cfg = copy.deepcopy(cfg)
+    node: Any = cfg
+    for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        path = ".".join(parts[: depth + 1])
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise TransCampError(f"--set {text}: {path}: index out of range (data has {len(node)} entries)")
+            key: Any = int(part)
+        else:
+            key = part
+            free = depth >= 1 and parts[0] == "model"
+            if key not in node and not free:
+                known = ", ".join(sorted(str(k) for k in node))
+                raise TransCampError(f"--set {text}: unknown config key {path!r} (known here: {known})")
+        if last:
+            node[key] = value
+        else:
+            if not isinstance(node[key], (dict, list)):
+                raise TransCampError(f"--set {text}: {path!r} is a value, not a section")
+            node = node[key]
+    return cfg
+
+
+def load_config(spec: str | Path | dict | None = None, overrides: list[str] = ()) -> dict:
+    """Defaults <- YAML file (path or packaged name) <- ``--set`` overrides, then validated."""
+    cfg = copy.deepcopy(DEFAULTS)
+    where = "config"
+    if isinstance(spec, dict):
+        user = spec
+    elif spec is not None:
+        path = find_config(spec)
+        where = str(path)
+        user = _read_yaml(path)
+    else:
+        user = {}
+    data = user.get("data")
+    cfg = _merge(cfg, {k: v for k, v in user.items() if k != "data"}, where)
+    if data is not None:
+        cfg["data"] = _merge_data(data, where)
+    for text in overrides:
+        cfg = apply_override(cfg, text)
+    if isinstance(cfg["data"], list):
+        cfg["data"] = _merge_data(cfg["data"], where)
+    cfg = _numbers(cfg)
+    validate_config(cfg, where)
+    return cfg
+
+
+def validate_config(cfg: dict, where: str = "config") -> None:
+    """Types and ranges of the keys that training relies on."""
+
+    def need(cond: bool, key: str, msg: str) -> None:
+        if not cond:
+            raise TransCampError(f"{where}: {key}: {msg}")
+
+    def number(key: str, value, positive: bool = False, integer: bool = False) -> None:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if integer:
+            ok = ok and float(value).is_integer()
+        need(ok and (not positive or value > 0), key,
+             f"expected a {'positive ' if positive else ''}{'integer' if integer else 'number'}, got {value!r}")
+
+    for i, d in enumerate(cfg["data"] if isinstance(cfg["data"], list) else [cfg["data"]]):
+        need(isinstance(d.get("format"), str), f"data[{i}].format", "a dataset format is required")
+        need(d.get("root") is not None, f"data[{i}].root",
+             "the dataset root is required (set it in the config or with --set data.root=PATH)")
+    variant = cfg["model"].get("variant")
+    need(variant in VARIANTS, "model.variant", f"unknown variant {variant!r} (one of {', '.join(VARIANTS)})")
+    need(cfg["optim"]["name"] in OPTIMIZERS, "optim.name",
+         f"unknown optimizer {cfg['optim']['name']!r} (one of {', '.join(OPTIMIZERS)})")
+    for key in ("lr_start", "lr_end"):
+        number(f"optim.{key}", cfg["optim"][key], positive=True)
+    for key in ("steps", "batch", "eval_every", "checkpoint_every", "log_every"):
+        number(f"train.{key}", cfg["train"][key], positive=True, integer=True)
+    number("train.seed", cfg["train"]["seed"], integer=True)
+    for key in ("window", "skip"):
+        number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
+    number("backbone.augment_copies", cfg["backbone"]["augment_copies"], integer=True)
+    need(cfg["backbone"]["freeze"] in FREEZE_MODES, "backbone.freeze",
+         f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")
+    number("backbone.lr_scale", cfg["backbone"]["lr_scale"], positive=True)
+    need(cfg["backbone"]["augment_copies"] >= 0, "backbone.augment_copies", "must be >= 0")
+    need(cfg["train"]["device"] in ("auto", "cpu", "cuda") or str(cfg["train"]["device"]).startswith("cuda:"),
+         "train.device", f"expected auto, cpu or cuda, got {cfg['train']['device']!r}")
+    need(cfg["train"]["amp_dtype"] in ("bfloat16", "float16"), "train.amp_dtype", "bfloat16 or float16")
+    for key in ("alpha", "alpha_t", "beta", "beta_t"):
+        number(f"loss.{key}", cfg["loss"][key])
+    for section, key in BOOLEAN_KEYS:
+        value = cfg[section][key]
+        need(isinstance(value, bool), f"{section}.{key}", f"expected true or false, got {value!r}")
+    for key in ("max_keypoints", "min_inliers", "corr_per_edge"):
+        number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
+    for key in ("long_side", "n_ref", "neighbours"):
+        if cfg["graph"][key] is not None:
+            number(f"graph.{key}", cfg["graph"][key], positive=key != "neighbours", integer=True)
+    for key in ("ratio", "threshold"):
+        number(f"graph.{key}", cfg["graph"][key], positive=True)
+    if cfg["train"]["threads"] is not None:
+        number("train.threads", cfg["train"]["threads"], positive=True, integer=True)
+    ref = cfg["refine"]
+    for key in ("map_neighbours", "min_track", "views", "min_inliers", "window_min_inliers", "window_iterations",
+                "ransac_iterations"):
+        number(f"refine.{key}", ref[key], positive=key != "window_iterations", integer=True)
+    for key in ("map_view_angle", "map_max_error", "view_angle", "threshold", "max_shift_extent", "max_rotation_deg",
+                "window_max_change"):
+        number(f"refine.{key}", ref[key], positive=True)
+    for key in ("min_parallax_deg", "min_inlier_ratio", "seed"):
+        number(f"refine.{key}", ref[key])
+    need(ref["min_track"] >= 2, "refine.min_track", "a map point needs at least 2 observations")
+    need(0 <= ref["min_inlier_ratio"] <= 1, "refine.min_inlier_ratio", "must be in [0, 1]")
+    if ref["max_shift"] is not None:
+        number("refine.max_shift", ref["max_shift"], positive=True)
+    need(isinstance(ref["window"], bool), "refine.window", f"expected true or false, got {ref['window']!r}")
+

@@ -1,0 +1,61 @@
+"""The machine a command runs on: which torch device to use, and the report benchmarks write."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+import cv2
+import torch
+
+from transcamp.errors import TransCampError
+
+
+def resolve_device(requested: str = "auto", local_rank: int | None = None) -> torch.device:
+    """``auto`` -> CUDA when available, else the CPU; ``cuda`` -> this process's GPU
+    (``local_rank`` under torchrun); anything else as given. A GPU that is not there is an error."""
+    requested = str(requested)
+    if requested == "auto":
+        requested = "cuda" if torch.cuda.is_available() else "cpu"
+    if requested.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise TransCampError(f"--device {requested}: CUDA is not available on this machine")
+        if requested == "cuda":
+            return torch.device("cuda", local_rank if local_rank is not None else torch.cuda.current_device())
+    try:
+        return torch.device(requested)
+    except RuntimeError as exc:
+        raise TransCampError(f"--device {requested!r}: not a device (cpu, cuda or cuda:N)") from exc
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_report() -> dict:
+    """CPU model, usable cores, threads, GPU, library versions and the load when the report is made."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {
+        "cpu": cpu_model(),
+        "nproc": usable,
+        "torch_threads": torch.get_num_threads(),
+        "opencv_threads": cv2.getNumThreads(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "opencv": cv2.__version__,
+        "platform": platform.platform(),
+        "load_average_at_start": list(load) if load else None,
+    }

@@ -1,0 +1,123 @@
+"""The one prediction path: frames -> windows -> padded batches -> localizer -> poses in world units.
+
+Training validation, ``transcamp eval``, ``transcamp localize`` and the benchmarks all call
+:func:`predict_frames`. Every localizer answers one interface, ``model(batch) -> dict``: the
+networks return ``q`` and a normalised ``t``; the retrieval baseline returns ``t_world`` (its
+poses are world units already) and the index of the training image it retrieved.
+
+Windows come from ``windows.test_windows`` (sequential data: every frame in exactly one window,
+so every frame gets exactly one prediction) or, for unordered sets (``graph.unordered``), from
+``windows.neighbour_windows`` over the frames' descriptors, each frame taking the prediction of
+the window it anchors.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from transcamp.batch import make_batch, to_device
+from transcamp.errors import TransCampError
+from transcamp.poses import quat_canonical, quat_normalize
+from transcamp.windows import neighbour_windows, test_windows
+
+# per-node outputs of a localizer that predictions keep, one value per frame
+PER_FRAME_OUTPUTS = ("retrieved", "similarity")
+
+def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddings: torch.Tensor | None = None,
+                      unordered: bool = False) -> tuple[list[list[int]], list[list[int]]]:
+    """(windows, for each window the positions whose prediction is kept).
+
+    Sequential frames: ``test_windows`` (all positions kept). ``unordered`` sets:
+    ``neighbour_windows`` on ``embeddings``, keeping only each window's anchor (first) frame.
+    """
+    if unordered and len(frames) > 1 and window_size > 1:
+        if embeddings is None:
+            raise TransCampError("unordered windows need one descriptor per frame")
+        desc = embeddings if embeddings.dim() == 2 else embeddings[0]
+        windows = [list(map(int, w)) for w in neighbour_windows(desc.numpy(), window_size)]
+        return windows, [[0] for _ in windows]
+    windows = [list(map(int, w)) for w in test_windows(frames, window_size, skip)]
+    return windows, [list(range(len(w))) for w in windows]
+
+
+@torch.no_grad()
+def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tensor, normalizer,
+                   window_size: int, skip: int = 1, device: str | torch.device = "cpu",
+                   batch_windows: int = 8, progress: bool = False,
+                   unordered: bool = False, images=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Predict the pose of every frame exactly once.
+
+    ``embeddings [M,C]`` aligned with ``frames``; ``graph_cache`` a ``prepare.GraphCache`` holding
+    the frames (``None`` for variants without a graph); ``normalizer`` the run's
+    ``PoseNormalizer``. Returns ``q [M,4]`` (w-first, unit, w >= 0), ``t [M,3]`` in world units
+    (float64 numpy) and ``extras``: ``no_edge [M]`` bool (the frame had no edge in its window),
+    ``windows`` (list of index lists), ``attention`` (per window ``[n,n]`` numpy, or None),
+    ``edges`` (per window ``[n,n]`` bool edge mask of the input graph). ``unordered``: windows of
+    each frame and its most similar frames (``neighbour_windows``) instead of capture order.
+    ``images`` (a ``preprocess.FrameImages``) feeds images instead of ``embeddings`` to a model
+    with a fine-tuned backbone of its own; ``embeddings`` then only order unordered windows.
+    """
+    frames = list(frames)
+    if not frames:
+        raise TransCampError("predict_frames: no frames to predict")
+    if embeddings.dim() == 3:
+        embeddings = embeddings[0]
+    if embeddings.shape[0] != len(frames):
+        raise TransCampError(f"predict_frames: {embeddings.shape[0]} embeddings for {len(frames)} frames")
+    if getattr(model, "backbone", None) is not None and images is None:
+        raise TransCampError("predict_frames: this model fine-tuned its backbone and needs the frames' images "
+                             "(images=FrameImages(...), e.g. data.image_source(config))")
+    device = torch.device(device)
+    windows, keep = inference_windows(frames, window_size, skip, embeddings, unordered)
+    M = len(frames)
+    q_out = np.full((M, 4), np.nan)
+    t_out = np.full((M, 3), np.nan)
+    no_edge = np.zeros(M, bool)
+    attention: list[np.ndarray | None] = []
+    edges: list[np.ndarray] = []
+    per_frame: dict[str, np.ndarray] = {}  # extra per-node outputs (retrieval: retrieved, similarity)
+    was_training = model.training
+    model.eval()
+    try:
+        starts = range(0, len(windows), batch_windows)
+        if progress:
+            starts = tqdm(starts, desc="predict", unit="batch", leave=False)
+        for start in starts:
+            chunk = windows[start:start + batch_windows]
+            feats = [images([frames[i] for i in w]) if images is not None else embeddings[w] for w in chunk]
+            batch = to_device(make_batch(frames, chunk, graph_cache, feats), device)
+            out = model(batch)
+            q = out["q"].float().cpu().numpy()
+            world = "t_world" in out
+            t = (out["t_world"] if world else out["t"]).double().cpu().numpy()
+            node_extras = {k: v.cpu().numpy() for k, v in out.items() if k in PER_FRAME_OUTPUTS}
+            att = out.get("attention")
+            att = att.float().cpu().numpy() if isinstance(att, torch.Tensor) else None
+            em = batch["edge_mask"].cpu().numpy()
+            for b, w in enumerate(chunk):
+                n = len(w)
+                off_diag = em[b, :n, :n] & ~np.eye(n, dtype=bool)
+                for pos in keep[start + b]:
+                    i = w[pos]
+                    q_out[i] = q[b, pos]
+                    t_out[i] = t[b, pos]
+                    no_edge[i] = not off_diag[pos].any()
+                    for key, value in node_extras.items():
+                        per_frame.setdefault(key, np.zeros(M, value.dtype))[i] = value[b, pos]
+                attention.append(att[b, :n, :n] if att is not None else None)
+                edges.append(em[b, :n, :n])
+    finally:
+        model.train(was_training)
+    if np.isnan(q_out).any():
+        missing = [frames[i].name for i in np.flatnonzero(np.isnan(q_out[:, 0]))[:5]]
+        raise TransCampError(f"predict_frames: windows left frames without a prediction, e.g. {missing}")
+    q_out = np.asarray(quat_canonical(quat_normalize(q_out)), dtype=np.float64)
+    if not world and normalizer is not None:
+        t_out = np.asarray(normalizer.denormalize(t_out), dtype=np.float64)
+    return q_out, t_out, {"no_edge": no_edge, "windows": windows, "attention": attention, "edges": edges,
+                          **per_frame}
+

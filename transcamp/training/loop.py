@@ -1,0 +1,371 @@
+"""`transcamp train`: train any variant from a YAML config, resumable, single process or DDP.
+
+Pipeline: load dataset(s) -> PoseNormalizer fitted on the training split -> frozen-backbone
+embeddings (cached) -> view-graph cache for the train and test splits -> random training windows
+-> model -> GraphLoss -> optimizer (SGD by default, learning rate annealed geometrically from
+``optim.lr_start`` to ``optim.lr_end`` over ``train.steps``, as in the paper). With
+``backbone.freeze`` partial or none the windows carry images instead of cached features and the
+backbone trains with the rest (:func:`fine_tunes`).
+
+A run directory holds ``config.yaml`` (resolved), ``normalizer.json``, ``checkpoint.pt`` (atomic;
+everything needed to continue exactly: weights, optimizer, scheduler, step, RNG states, window
+sampler), ``metrics.jsonl`` / ``metrics.csv`` and TensorBoard events when tensorboard is installed.
+Under ``torchrun`` (RANK/WORLD_SIZE set) the model is wrapped in DistributedDataParallel, windows
+are sharded by rank and only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from transcamp.batch import batch_from_items
+from transcamp.config import CONFIG_DIR, VARIANTS, cache_root, load_config, needs_graph
+from transcamp.data import Part, load_parts
+from transcamp.errors import TransCampError
+from transcamp.hardware import resolve_device
+from transcamp.loss import describe_terms, nonfinite_terms
+from transcamp.metrics import pose_errors
+from transcamp.model.build import build_network, model_config
+from transcamp.model.retrieval import RetrievalLocalizer
+from transcamp.predict import predict_frames
+from transcamp.runs import load_checkpoint, read_weights_file, save_checkpoint, write_run_files
+from transcamp.training.distributed import Dist, init_distributed
+from transcamp.training.logs import MetricsLog
+from transcamp.training.optim import build_loss, build_optimizer, build_scheduler, param_groups
+from transcamp.training.sampler import WindowSampler
+from transcamp.training.state import rng_state, seed_everything, set_rng_state
+
+
+def evaluate_parts(model, parts: list[Part], cfg: dict, device) -> dict:
+    """Median / mean errors on the test split of every part (world units)."""
+
+    out: dict[str, float] = {}
+    te_all, re_all = [], []
+    for part in parts:
+        if not part.test:
+            continue
+        q, t, _ = predict_frames(model, part.test, part.graph, part.test_feats, part.normalizer,
+                                 window_size=int(cfg["graph"]["window"]), skip=int(cfg["graph"]["skip"]),
+                                 device=device, batch_windows=int(cfg["train"]["batch"]),
+                                 unordered=bool(cfg["graph"]["unordered"]), images=part.images)
+        te, re = pose_errors(q, t, np.stack([f.q for f in part.test]), np.stack([f.t for f in part.test]))
+        te_all.append(te)
+        re_all.append(re)
+        if len(parts) > 1:
+            out[f"val_{part.label}_median_translation_error"] = float(np.median(te))
+            out[f"val_{part.label}_median_rotation_error_deg"] = float(np.median(re))
+    if not te_all:
+        return out
+    te, re = np.concatenate(te_all), np.concatenate(re_all)
+    out.update(val_median_translation_error=float(np.median(te)), val_median_rotation_error_deg=float(np.median(re)),
+               val_mean_translation_error=float(te.mean()), val_mean_rotation_error_deg=float(re.mean()))
+    return out
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the run folder, the steps done and the last validation."""
+
+    run_dir: Path
+    step: int
+    metrics: dict = field(default_factory=dict)
+    model: Any = None
+    seconds: float = 0.0
+    stopped_early: bool = False
+
+
+class _StopFlag:
+    """SIGINT sets ``requested``; training checkpoints at the end of the step, then stops."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.getsignal(signal.SIGINT)
+
+            def handler(signum, frame):
+                if self.requested:
+                    raise KeyboardInterrupt
+                self.requested = True
+
+            signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, main: bool) -> None:
+    ckpt = run_dir / "checkpoint.pt"
+    if resume and not ckpt.is_file():
+        raise TransCampError(f"--resume: {ckpt} does not exist (nothing to resume)")
+    if not resume and ckpt.exists():
+        raise TransCampError(f"--out {run_dir} already holds a run (checkpoint.pt): pass --resume to continue "
+                             "it or choose another --out")
+    if main:
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TransCampError(f"--out {run_dir}: cannot create the run folder ({exc})") from exc
+
+
+def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str | Path | None = None,
+          max_steps: int | None = None, progress: bool = True) -> TrainResult:
+    """Train (or resume) the run ``run_dir`` with the resolved config ``cfg``."""
+    run_dir = Path(run_dir)
+    if cfg["train"]["threads"]:
+        torch.set_num_threads(int(cfg["train"]["threads"]))
+    dist_info = init_distributed("cuda" if str(cfg["train"]["device"]).startswith("cuda") or (
+        cfg["train"]["device"] == "auto" and torch.cuda.is_available()) else "cpu")
+    device = resolve_device(str(cfg["train"]["device"]), dist_info.local_rank if dist_info.enabled else None)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    _prepare_run_dir(run_dir, resume, dist_info.main)
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt", "--resume") if resume else None
+    variant = cfg["model"]["variant"]
+    seed = int(cfg["train"]["seed"])
+    mc = model_config(cfg)
+    caches = cache_root(cfg)
+    show = progress and dist_info.main
+
+    # caches: rank 0 computes, the others read them afterwards
+    if dist_info.main:
+        parts = load_parts(cfg, caches, device, show, needs_graph(variant))
+    dist_info.barrier()
+    if not dist_info.main:
+        parts = load_parts(cfg, caches, device, False, needs_graph(variant))
+    feature_dim = int(parts[0].train_feats.shape[-1])
+
+    if dist_info.main:
+        write_run_files(run_dir, cfg, parts[0].normalizer)
+
+    if variant == "retrieval":
+        return _store_retrieval(cfg, parts, run_dir, device, dist_info)
+
+    seed_everything(seed)
+    model = build_network(variant, mc, feature_dim, cfg["backbone"]).to(device)
+    if init_from is not None and ckpt is None:
+        _init_weights(model, Path(init_from), variant)
+    loss_fn = build_loss(cfg["loss"])
+    optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
+    scheduler = build_scheduler(optimizer, cfg)
+    amp = bool(cfg["train"]["amp"])
+    amp_dtype = torch.bfloat16 if cfg["train"]["amp_dtype"] == "bfloat16" else torch.float16
+    if amp and device.type != "cuda" and amp_dtype != torch.bfloat16:
+        raise TransCampError("train.amp on the CPU needs train.amp_dtype=bfloat16 (float16 autocast is CUDA only)")
+    scaler = torch.amp.GradScaler("cuda", enabled=amp and device.type == "cuda" and amp_dtype == torch.float16)
+    sampler = WindowSampler(parts, cfg["graph"]["window"], cfg["graph"]["skip"], cfg["train"]["batch"], seed,
+                            cfg["train"]["windows_per_epoch"], dist_info.rank, dist_info.world,
+                            unordered=bool(cfg["graph"]["unordered"]))
+    step = 0
+    if ckpt is not None:
+        if ckpt.get("variant") != variant:
+            raise TransCampError(f"--resume: the checkpoint is a {ckpt.get('variant')} run, the config says {variant}")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        if ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
+        sampler.load_state_dict(ckpt["sampler"])
+        set_rng_state(ckpt["rng"])
+        step = int(ckpt["step"])
+
+    net = model
+    if dist_info.enabled:
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                      find_unused_parameters=True)
+
+    steps = int(cfg["train"]["steps"])
+    stop_at = min(steps, int(max_steps)) if max_steps is not None else steps
+    log = MetricsLog(run_dir, dist_info.main, resume_step=step if ckpt is not None else None)
+
+    def checkpoint() -> None:
+        if not dist_info.main:
+            return
+        save_checkpoint(run_dir / "checkpoint.pt", {
+            "variant": variant, "model": model.state_dict(), "model_config": mc,
+            "feature_dim": feature_dim, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict() if scaler.is_enabled() else None, "step": step,
+            "sampler": sampler.state_dict(), "rng": rng_state(), "config": cfg,
+            "normalizers": [p.normalizer.to_dict() for p in parts], "labels": [p.label for p in parts]})
+        log.flush()
+
+    last_eval: dict = {}
+    start = time.perf_counter()
+    bar = tqdm(total=stop_at, initial=step, desc=f"train {variant}", unit="step", disable=not show)
+    model.train()
+    stopped = False
+    with _StopFlag() as stop:
+        while step < stop_at:
+            items = sampler.next_batch()
+            batch, names = batch_from_items(parts, items)
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            ctx = torch.autocast(device.type, dtype=amp_dtype) if amp else nullcontext()
+            with ctx:
+                out = net(batch)
+                total, terms = loss_fn(out, batch)
+            _check_finite(total, terms, step + 1, names, dist_info, device)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(total).backward()
+            if cfg["optim"]["grad_clip"]:
+                scaler.unscale_(optimizer)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), float(cfg["optim"]["grad_clip"]))
+            lr = optimizer.param_groups[0]["lr"]
+            scaler.step(optimizer)
+            scaler.update()
+            scheduler.step()
+            step += 1
+            bar.update()
+            if step % int(cfg["train"]["log_every"]) == 0 or step == stop_at:
+                row = {"step": step, "epoch": sampler.epoch, "lr": lr, "loss": float(total.detach()),
+                       **{k: float(v.detach()) for k, v in terms.items()},
+                       "seconds": time.perf_counter() - start}
+                log.add(row)
+                bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{lr:.2e}")
+            if dist_info.main and (step % int(cfg["train"]["eval_every"]) == 0 or step == steps):
+                last_eval = evaluate_parts(model, parts, cfg, device)
+                if last_eval:
+                    log.add({"step": step, **last_eval})
+                model.train()
+            if step % int(cfg["train"]["checkpoint_every"]) == 0:
+                checkpoint()
+            if stop.requested:
+                stopped = True
+                break
+    bar.close()
+    checkpoint()
+    log.close()
+    seconds = time.perf_counter() - start
+    if stopped:
+        if dist_info.main:
+            print(f"transcamp train: interrupted at step {step}; resume with --resume --out {run_dir}")
+        raise KeyboardInterrupt
+    return TrainResult(run_dir, step, last_eval, model, seconds, stopped_early=step < steps)
+
+
+def _check_finite(total, terms: dict, step: int, names: list[list[str]], dist_info: Dist, device) -> None:
+    """Stop with a TransCampError naming the step and the windows when the loss is NaN/inf."""
+    bad = nonfinite_terms(total, terms)
+    flag = torch.tensor([1.0 if bad else 0.0], device=device)
+    if dist_info.enabled:
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    if flag.item() == 0:
+        return
+    if not bad:
+        raise TransCampError(f"non-finite loss at step {step} on another rank: training stopped")
+    values = describe_terms(total, terms, bad)
+    windows = "; ".join("[" + ", ".join(w) + "]" for w in names)
+    raise TransCampError(f"non-finite loss at step {step} ({values}); the batch's windows: {windows}. "
+                         "The last checkpoint is intact; lower optim.lr_start or check these frames' poses.")
+
+
+def _init_weights(model, path: Path, variant: str) -> None:
+    """``--init-from``: copy matching weights (not optimiser state) from another run's checkpoint."""
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    ckpt = read_weights_file(path, "--init-from")
+    state = ckpt.get("model") if "model" in ckpt else ckpt
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise TransCampError(f"--init-from {path}: no model weights in this file")
+    own = model.state_dict()
+    mismatched = [k for k, v in state.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    if mismatched:
+        raise TransCampError(f"--init-from {path}: weights do not fit this model (e.g. {mismatched[0]} "
+                             f"{tuple(state[mismatched[0]].shape)} vs {tuple(own[mismatched[0]].shape)}); "
+                             "use the same model section and backbone")
+    result = model.load_state_dict(state, strict=False)
+    if not set(own) - set(result.missing_keys):
+        raise TransCampError(f"--init-from {path}: no weight of the checkpoint matches a {variant} model")
+
+
+def _store_retrieval(cfg: dict, parts: list[Part], run_dir: Path, device, dist_info: Dist) -> TrainResult:
+    """The retrieval baseline: store training descriptors and world-unit poses, then validate."""
+    model = RetrievalLocalizer(torch.cat([p.train_feats[0] for p in parts]),
+                               np.concatenate([np.stack([f.q for f in p.train]) for p in parts]),
+                               np.concatenate([np.stack([f.t for f in p.train]) for p in parts]))
+    metrics = evaluate_parts(model, parts, cfg, device)
+    if dist_info.main:
+        save_checkpoint(run_dir / "checkpoint.pt", {
+            "variant": "retrieval", "retrieval": model.state(), "model_config": {},
+            "feature_dim": int(model.descriptors.shape[1]), "step": 0, "config": cfg,
+            "normalizers": [p.normalizer.to_dict() for p in parts], "labels": [p.label for p in parts]})
+        log = MetricsLog(run_dir, True)
+        if metrics:
+            log.add({"step": 0, **metrics})
+        log.close()
+    return TrainResult(run_dir, 0, metrics, model)
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("--config", help="YAML config: a path or a packaged name (synth, 7scenes, cambridge, "
+                                         "robotcar, fox, kitti); optional with --resume")
+    parser.add_argument("--out", help="run folder (default: runs/<config name>-<variant>)")
+    parser.add_argument("--variant", choices=VARIANTS, help="model variant (sets model.variant)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set train.steps=500 (repeatable)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    parser.add_argument("--init-from", metavar="CKPT", help="start from these weights (a checkpoint.pt or run "
+                                                            "folder), e.g. a pretrained run; optimiser restarts")
+    parser.add_argument("--seed", type=int, help="random seed (sets train.seed)")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (sets train.device)")
+    parser.add_argument("--max-steps", type=int, metavar="N",
+                        help="stop after step N (checkpointed; the schedule still spans train.steps)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def resolve_args(args) -> tuple[dict, Path]:
+    """The resolved config and run folder of the command-line arguments."""
+    overrides = list(args.overrides)
+    if args.variant:
+        overrides.append(f"model.variant={args.variant}")
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    if args.device:
+        overrides.append(f"train.device={args.device}")
+    if args.resume:
+        if not args.out:
+            raise TransCampError("--resume needs --out RUN_DIR (the run to continue)")
+        saved = Path(args.out) / "config.yaml"
+        if not saved.is_file():
+            raise TransCampError(f"--resume: {saved} does not exist (nothing to resume)")
+        if args.config:
+            print("transcamp train: --resume uses the run's own config.yaml; --config is ignored")
+        return load_config(saved, overrides), Path(args.out)
+    if not args.config:
+        raise TransCampError("--config is required (a YAML path or one of: "
+                             + ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))) + ")")
+    cfg = load_config(args.config, overrides)
+    out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-{cfg['model']['variant']}"
+    return cfg, out
+
+
+def run(args) -> int:
+    if args.max_steps is not None and args.max_steps < 1:
+        raise TransCampError(f"--max-steps must be positive, got {args.max_steps}")
+    cfg, out = resolve_args(args)
+    result = train(cfg, out, resume=args.resume, init_from=args.init_from, max_steps=args.max_steps,
+                   progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:
+        summary = {"run": str(result.run_dir), "step": result.step, "seconds": round(result.seconds, 2),
+                   **result.metrics}
+        print(json.dumps(summary))
+    return 0
+

@@ -1,0 +1,61 @@
+"""Loss, optimiser and learning-rate schedule of a training config.
+
+The paper trains with SGD and a learning rate annealed geometrically from 1e-3 to 1e-5
+(:func:`geometric_lr_factor`); Adam and AdamW are offered too. A fine-tuned backbone gets its own
+parameter group at ``lr * backbone.lr_scale``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from transcamp.errors import TransCampError
+from transcamp.loss import GraphLoss
+
+
+def build_loss(loss_cfg: dict):
+    try:
+        return GraphLoss(**loss_cfg)
+    except (ValueError, TypeError) as exc:
+        raise TransCampError(f"config: loss section: {exc}") from exc
+
+
+def param_groups(model, backbone_lr_scale: float = 1.0) -> list[dict]:
+    """Trainable parameters; a fine-tuned backbone's in their own group at ``lr * backbone_lr_scale``."""
+    head, body = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (body if name.startswith("backbone.") else head).append(p)
+    groups = [{"params": head, "lr_scale": 1.0}]
+    if body:
+        groups.append({"params": body, "lr_scale": float(backbone_lr_scale)})
+    return groups
+
+
+def build_optimizer(groups: list[dict], optim_cfg: dict):
+    """The optimiser of :func:`param_groups`, each group at ``lr_start * lr_scale``."""
+
+    name, lr, wd = optim_cfg["name"], float(optim_cfg["lr_start"]), float(optim_cfg["weight_decay"])
+    params = [dict(g, lr=lr * float(g["lr_scale"])) for g in groups]
+    if name == "sgd":
+        return torch.optim.SGD(params, lr=lr, momentum=float(optim_cfg["momentum"]),
+                               nesterov=bool(optim_cfg["nesterov"]), weight_decay=wd)
+    if name == "adam":
+        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
+    return torch.optim.AdamW(params, lr=lr, weight_decay=wd)
+
+
+def geometric_lr_factor(step: int, steps: int, lr_start: float, lr_end: float) -> float:
+    """``lr(step) / lr_start``: geometric from ``lr_start`` (step 0) to ``lr_end`` (last step)."""
+    if steps <= 1:
+        return 1.0
+    return (lr_end / lr_start) ** (min(step, steps - 1) / (steps - 1))
+
+
+def build_scheduler(optimizer, cfg: dict):
+    factor = functools.partial(geometric_lr_factor, steps=int(cfg["train"]["steps"]),
+                               lr_start=float(cfg["optim"]["lr_start"]), lr_end=float(cfg["optim"]["lr_end"]))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+

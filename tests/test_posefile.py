@@ -7,8 +7,17 @@ import pytest
 import torch
 
 from transcamp.errors import TransCampError
-from transcamp.posefile import cambridge_to_camera_to_world, read_pose_csv, read_poses, write_poses
-from transcamp.poses import quat_angle, quat_to_matrix, random_rotation_quat
+from transcamp.posefile import (
+    CENTRE_AND_WORLD_TO_CAMERA,
+    WORLD_TO_CAMERA,
+    TableBuilder,
+    cambridge_to_camera_to_world,
+    read_columns,
+    read_pose_csv,
+    read_poses,
+    write_poses,
+)
+from transcamp.poses import quat_angle, quat_inverse, quat_to_matrix, random_rotation_quat
 
 GOOD = "a.png 1 2 3 1 0 0 0\n"
 
@@ -84,6 +93,48 @@ def test_missing_directory_and_binary(tmp_path):
         read_poses(tmp_path / "b.txt")
 
 
+def test_byte_order_mark_is_not_part_of_the_first_name(tmp_path):
+    p = tmp_path / "p.txt"
+    p.write_bytes(b"\xef\xbb\xbf" + b"a.png 1 2 3 1 0 0 0\r\nb.png 0 0 0 1 0 0 0\r\n")
+    assert read_poses(p).names == ["a.png", "b.png"]
+    c = tmp_path / "c.csv"
+    c.write_bytes(b"\xef\xbb\xbfscene,split,seq,img_path,t1,t2,t3,q1,q2,q3,q4\ns,test,seq-01,a.png,0,0,0,1,0,0,0\n")
+    assert read_pose_csv(c).names == ["a.png"]
+
+
+def test_read_columns_any_order_and_extra_columns(tmp_path):
+    p = tmp_path / "tum.txt"
+    p.write_text("# timestamp tx ty tz qx qy qz qw\n12.5 1 2 3 0 0 0.6 0.8\n")
+    table = read_columns(p, "timestamp tx ty tz qx qy qz qw")
+    assert table.names == ["12.5"] and np.allclose(table.q, [[0.8, 0, 0, 0.6]]) and np.array_equal(table.t, [[1, 2, 3]])
+    p.write_text("a 1 0 0 0 4 5 6 0.5 0.1 77\n")
+    table = read_columns(p, "name qw qx qy qz tx ty tz r t n")
+    assert np.array_equal(table.t, [[4, 5, 6]])
+    p.write_text("a 1 0 0 0 4 5 6\n")
+    with pytest.raises(TransCampError, match=r"tum\.txt:1: expected 11 fields `name qw qx qy qz tx ty tz r t n`, got"):
+        read_columns(p, "name qw qx qy qz tx ty tz r t n")
+
+
+def test_builder_conventions(tmp_path):
+    gen = torch.Generator().manual_seed(1)
+    q = random_rotation_quat(5, gen).numpy()
+    t = torch.randn((5, 3), generator=gen, dtype=torch.float64).numpy()
+    R = quat_to_matrix(q)
+    q_w2c, t_w2c = quat_inverse(q), -np.einsum("nji,nj->ni", R, t)
+    for convention, (qq, tt) in ((WORLD_TO_CAMERA, (q_w2c, t_w2c)), (CENTRE_AND_WORLD_TO_CAMERA, (q_w2c, t))):
+        builder = TableBuilder(tmp_path / "x", convention)
+        for i in range(5):
+            builder.add_values(i + 1, f"f{i}", tt[i], -2.0 * qq[i])  # any sign and scale: same rotation
+        table = builder.build()
+        assert np.allclose(quat_angle(table.q, q), 0, atol=1e-6) and np.allclose(table.t, t, atol=1e-12)
+        assert (table.q[:, 0] >= 0).all() and table.num_normalized == 5
+    builder = TableBuilder(tmp_path / "x")
+    with pytest.raises(TransCampError, match=r"x:3: pose is not finite"):
+        builder.add_values(3, "a", [0, 0, np.inf], [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="unknown pose convention"):
+        TableBuilder(tmp_path / "x", "c2w")
+
+
 def test_select_and_index(tmp_path):
     p = tmp_path / "p.txt"
     p.write_text("a 0 0 0 1 0 0 0\nb 1 0 0 1 0 0 0\nc 2 0 0 1 0 0 0\n")
@@ -156,4 +207,7 @@ def test_cambridge_nonunit_quaternions_reported(shared_data):
     table = read_pose_csv(shared_data / "poses_only/cambridge/Street_test.csv")
     assert table.num_normalized == 26
     assert "normalised 26 non-unit quaternion(s) on line(s) 57 (|q|=0.9975)" in table.warnings[0]
+    assert "and 16 more" in table.warnings[0]
+    assert set(table.extra) == {"scene", "split", "seq"} and len(table.extra["seq"]) == len(table)
+    assert len(table.select(np.arange(3))) == 3
     assert np.allclose(np.linalg.norm(table.q, axis=1), 1.0, atol=1e-12)

@@ -14,7 +14,7 @@ import torch
 
 from transcamp.cli import main
 from transcamp.posefile import read_pose_csv, write_poses
-from transcamp.poses import axis_angle_to_quat, quat_multiply
+from transcamp.poses import axis_angle_to_quat, qt_to_matrix, quat_inverse, quat_multiply, quat_to_matrix
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,7 +101,7 @@ def test_malformed_prediction_names_file_and_line(scene, tmp_path, capsys, line,
     d, _ = scene
     pred = tmp_path / "pred.txt"
     pred.write_text("# header\nchess/seq-03/frame-000001.color.png 0 0 0 1 0 0 0\n" + line + "\n")
-    assert main(["score", "--pred", str(pred), "--gt", str(d / "gt.txt")]) == 2
+    assert main(["score", "--pred", str(pred), "--gt", str(d / "gt.txt"), "--pred-format", "poses"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("transcamp score: error: ") and message in err
 
@@ -115,8 +115,12 @@ def test_bad_arguments(scene, tmp_path, capsys):
     assert "--thresholds: cannot parse '5deg'" in capsys.readouterr().err
     other = tmp_path / "other.txt"
     other.write_text("x.png 0 0 0 1 0 0 0\n")
-    assert main(["score", "--pred", str(other), "--gt", str(d / "gt.txt")]) == 2
+    assert main(["score", "--pred", str(other), "--gt", str(d / "gt.txt"), "--pred-format", "poses"]) == 2
     assert "no predicted frame name matches" in capsys.readouterr().err
+    # without a header line, an identity pose reads the same in poses and hloc order: auto asks
+    assert main(["score", "--pred", str(other), "--gt", str(d / "gt.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "could be poses or hloc" in err and "pass --pred-format poses" in err
 
 
 def test_console_script(scene):
@@ -130,3 +134,83 @@ def test_console_script(scene):
     assert res.returncode == 0, res.stderr
     assert "median" in res.stdout and "0.05 m, 5 deg" in res.stdout
     assert math.isclose(float(res.stdout.split("rotation [deg]")[1].split()[0]), 3.0)
+
+
+# --------------------------------------------------------------------------- peer formats, BOM, names, --out
+
+
+def known_poses(n=4):
+    """n camera-to-world poses along a short path (no shared data needed)."""
+    gen = torch.Generator().manual_seed(3)
+    axis = torch.randn((n, 3), generator=gen, dtype=torch.float64)
+    q = axis_angle_to_quat(axis, torch.full((n,), 0.4, dtype=torch.float64)).numpy()
+    t = np.stack([[0.3 * i, -1.0 + 0.1 * i, 2.0] for i in range(n)])
+    names = [f"seq-01/frame-{i:06d}.color.png" for i in range(n)]
+    return names, q, t
+
+
+def test_score_hloc_predictions_against_7scenes_folder(tmp_path, capsys):
+    """Both sides in their own format and convention: hloc world-to-camera vs 7-Scenes pose.txt."""
+    names, q, t = known_poses()
+    seq = tmp_path / "chess" / "seq-01"
+    seq.mkdir(parents=True)
+    for name, T in zip(names, qt_to_matrix(q, t)):
+        (seq / name.split("/")[1].replace(".color.png", ".pose.txt")).write_text(
+            "".join("\t".join(repr(float(v)) for v in row) + "\t\n" for row in T))
+    q_w2c = quat_inverse(q)
+    t_w2c = -np.einsum("nij,nj->ni", quat_to_matrix(q_w2c), t)
+    lines = [f"{n} {' '.join(map(str, a.tolist()))} {' '.join(map(str, b.tolist()))}"
+             for n, a, b in zip(names[1:], q_w2c[1:], t_w2c[1:])]
+    (tmp_path / "results.txt").write_text("\n".join(lines) + "\n")
+    rc = main(["score", "--pred", str(tmp_path / "results.txt"), "--gt", str(tmp_path / "chess"),
+               "--out", str(tmp_path / "out")])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "results.txt (hloc) vs" in out and "chess (7scenes)" in out
+    m = json.loads((tmp_path / "out/metrics.json").read_text())
+    assert (m["num_frames"], m["num_predicted"], m["num_missing"]) == (4, 3, 1)
+    assert m["max_translation_error"] < 1e-9 and m["max_rotation_error_deg"] < 1e-6
+    # the same file read as world-to-camera the wrong way round gives large errors
+    assert main(["score", "--pred", str(tmp_path / "results.txt"), "--gt", str(tmp_path / "chess"),
+                 "--pred-format", "poses"]) == 0
+    out, err = capsys.readouterr()
+    assert "read as poses; it looks like hloc" in err
+
+
+def test_bom_keeps_the_first_frame(tmp_path, capsys):
+    names, q, t = known_poses()
+    write_poses(tmp_path / "gt.txt", names, q, t)
+    write_poses(tmp_path / "pred.txt", names, q, t)
+    (tmp_path / "pred.txt").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "pred.txt").read_bytes())
+    assert main(["score", "--pred", str(tmp_path / "pred.txt"), "--gt", str(tmp_path / "gt.txt"),
+                 "--out", str(tmp_path / "out")]) == 0
+    m = json.loads((tmp_path / "out/metrics.json").read_text())
+    assert (m["num_predicted"], m["num_missing"], m["num_ignored"]) == (4, 0, 0)
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_names_differing_in_unicode_normalisation_are_named(tmp_path, capsys):
+    names, q, t = known_poses()
+    names[0] = "caf\u00e9/frame-000000.png"  # NFC
+    pred_names = list(names)
+    pred_names[0] = "cafe\u0301/frame-000000.png"  # NFD: looks identical
+    write_poses(tmp_path / "gt.txt", names, q, t)
+    write_poses(tmp_path / "pred.txt", pred_names, q, t)
+    assert main(["score", "--pred", str(tmp_path / "pred.txt"), "--gt", str(tmp_path / "gt.txt")]) == 0
+    err = capsys.readouterr().err
+    assert "ignored 1 prediction(s)" in err
+    assert "1 predicted name(s) differ from a ground-truth name only in Unicode normalisation" in err
+    assert "'cafe\\u0301/frame-000000.png' vs 'caf\\xe9/frame-000000.png'" in err
+    write_poses(tmp_path / "pred1.txt", pred_names[:1], q[:1], t[:1])
+    assert main(["score", "--pred", str(tmp_path / "pred1.txt"), "--gt", str(tmp_path / "gt.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "no predicted frame name matches" in err and "only in Unicode normalisation" in err
+
+
+def test_out_that_is_a_file_is_refused_first(tmp_path, capsys):
+    (tmp_path / "taken").write_text("x\n")
+    rc = main(["score", "--pred", str(tmp_path / "missing.txt"), "--gt", str(tmp_path / "missing.txt"),
+               "--out", str(tmp_path / "taken")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith("transcamp score: error: --out ") and "taken: is a file, expected a folder" in err

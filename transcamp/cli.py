@@ -17,6 +17,7 @@ from transcamp.errors import TransCampError
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "score": ("transcamp.score", "score a poses file against ground truth"),
+    "convert": ("transcamp.convert", "rewrite another project's pose output as a poses file"),
     "info": ("transcamp.info", "summarise a dataset on disk as JSON"),
     "synth": ("transcamp.synth", "render the built-in synthetic scene (7Scenes layout)"),
     "prepare": ("transcamp.graph.prepare", "extract features and matches for a split and cache them"),

@@ -207,5 +207,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.threads < 0:
+        raise TransCampError(f"--threads must be >= 0 (0: PyTorch's default), got {args.threads}")
     run_demo(args.out, args.fast, args.device, args.threads or None, args.seed, progress=not args.quiet)
     return 0

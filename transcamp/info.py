@@ -1,4 +1,9 @@
-"""`transcamp info`: summarise a dataset on disk as JSON (checks a local copy before training)."""
+"""`transcamp info`: summarise a dataset on disk as JSON (checks a local copy before training).
+
+Every image is checked as the readers load it (``common.check_image``: its header reads and a JPEG
+or PNG is not cut short), so a broken copy fails here, or is counted in ``skipped`` with
+``--skip-unreadable``, instead of at training time.
+"""
 
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ def summary(dataset: Dataset) -> dict:
                         "diagonal": round(float(np.linalg.norm(hi - lo)), 6)},
         "units": dataset.units,
         "has_intrinsics": all(f.K is not None for f in frames),
+        "has_distortion": any(f.distortion is not None for f in frames),
         "image_size": list(size) if size else None,
         "skipped": len(dataset.skipped),
         "dropped": len(dataset.dropped),

@@ -77,6 +77,14 @@ def check_output_file(path: str | Path, option: str) -> Path:
     return path
 
 
+def check_output_dir(path: str | Path, option: str) -> Path:
+    """An output that must be a folder: refuse an existing file before any work is done."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise TransCampError(f"{option} {path}: is a file, expected a folder")
+    return path
+
+
 # --------------------------------------------------------------------------- images
 
 

@@ -1,9 +1,12 @@
 """Poses files: ``name tx ty tz qw qx qy qz`` per line (camera-to-world, w-first), ``#`` comments.
 
-Also reads the pose-only CSV tables of ``shared/data/poses_only`` (``read_pose_csv``).
-Every problem in a file raises :class:`~transcamp.errors.TransCampError` naming the file and the
-line, so that a user can fix it; quaternions a little off unit length (rounded files) are
-normalised and reported instead, because rejecting them would refuse real-world data.
+Also reads the pose-only CSV tables of ``shared/data/poses_only`` (``read_pose_csv``), and any
+whitespace table of one pose per line whose columns are named (:func:`read_columns`, which the
+peer formats of :mod:`transcamp.formats` use). :class:`TableBuilder` turns the values of every
+reader into a camera-to-world table, whatever the file's convention. Every problem in a file
+raises :class:`~transcamp.errors.TransCampError` naming the file and the line, so that a user can
+fix it; quaternions a little off unit length (rounded files) are normalised and reported instead,
+because rejecting them would refuse real-world data.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from transcamp.errors import TransCampError
 from transcamp.io import write_atomic_text
-from transcamp.poses import quat_canonical, quat_inverse, quat_normalize
+from transcamp.poses import quat_canonical, quat_inverse, quat_normalize, quat_to_matrix
 
 UNIT_TOLERANCE = 1e-3
 """Quaternions whose norm differs from 1 by more than this are reported as normalised."""
@@ -26,6 +29,15 @@ ZERO_NORM = 1e-8
 """Quaternions with a smaller norm are rejected: they define no rotation."""
 
 POSE_FIELDS = "name tx ty tz qw qx qy qz"
+BOM = "\ufeff"
+
+# How a file stores a pose; TableBuilder converts each to camera-to-world.
+CAMERA_TO_WORLD = "camera-to-world"
+WORLD_TO_CAMERA = "world-to-camera"  # q and t of x_cam = R x_world + t (COLMAP, hloc, ACE, kapture)
+CENTRE_AND_WORLD_TO_CAMERA = "camera centre, world-to-camera rotation"  # VisualSFM / Cambridge
+CONVENTIONS = (CAMERA_TO_WORLD, WORLD_TO_CAMERA, CENTRE_AND_WORLD_TO_CAMERA)
+_T_COLUMNS = ("tx", "ty", "tz")
+_Q_COLUMNS = ("qw", "qx", "qy", "qz")
 CSV_COLUMNS = ("scene", "split", "seq", "img_path", "t1", "t2", "t3", "q1", "q2", "q3", "q4")
 _MAX_LISTED = 10
 
@@ -74,11 +86,18 @@ class PoseTable:
         )
 
 
-class _TableBuilder:
-    """Validates rows one by one and assembles a PoseTable; shared by both file formats."""
+class TableBuilder:
+    """Validates rows one by one and assembles a camera-to-world PoseTable; shared by all readers.
 
-    def __init__(self, path: Path):
+    ``convention`` (one of :data:`CONVENTIONS`) says how the added values are stored; validation
+    (finite values, non-zero quaternions, unit norm report, unique names) sees them as written.
+    """
+
+    def __init__(self, path: Path, convention: str = CAMERA_TO_WORLD):
+        if convention not in CONVENTIONS:
+            raise ValueError(f"unknown pose convention {convention!r}")
         self.path = path
+        self.convention = convention
         self.names: list[str] = []
         self.values: list[list[float]] = []
         self.lines: list[int] = []
@@ -99,9 +118,19 @@ class _TableBuilder:
             if not math.isfinite(v):
                 raise self.error(line, f"{label} is not finite: {text!r}")
             values.append(v)
+        self.add_values(line, name, values[:3], values[3:])
+
+    def add_values(self, line: int, name: str, t, q) -> None:
+        """Add a row from numbers: translation ``t`` (3) and w-first quaternion ``q`` (4).
+
+        ``line`` is the source line for messages (0 where a pose has none: one file per frame).
+        """
+        values = [float(v) for v in (*t, *q)]
+        if not all(math.isfinite(v) for v in values):
+            raise self.error(line, f"pose is not finite ({' '.join(map(repr, values))})")
         norm = math.sqrt(sum(v * v for v in values[3:]))
         if norm < ZERO_NORM:
-            raise self.error(line, f"quaternion has zero norm ({' '.join(fields[3:])})")
+            raise self.error(line, f"quaternion has zero norm ({' '.join(f'{v:g}' for v in values[3:])})")
         if abs(norm - 1.0) > UNIT_TOLERANCE:
             self.normalized.append((line, norm))
         if name in self.first_line:
@@ -115,39 +144,55 @@ class _TableBuilder:
         if not self.names:
             raise TransCampError(f"{self.path}: no poses in file")
         arr = np.asarray(self.values, dtype=np.float64)
-        q = quat_canonical(quat_normalize(arr[:, 3:]))
+        q, t = quat_normalize(arr[:, 3:]), arr[:, :3].copy()
+        if self.convention == WORLD_TO_CAMERA:  # centre = -R^T t
+            t = -np.einsum("nji,nj->ni", quat_to_matrix(q), t)
+        if self.convention != CAMERA_TO_WORLD:
+            q = quat_inverse(q)
+        q = quat_canonical(q)
         warnings = []
         if self.normalized:
             listed = ", ".join(f"{ln} (|q|={n:.4g})" for ln, n in self.normalized[:_MAX_LISTED])
-            extra = len(self.normalized) - _MAX_LISTED
-            more = f" and {extra} more" if extra > 0 else ""
+            unlisted = len(self.normalized) - _MAX_LISTED
+            more = f" and {unlisted} more" if unlisted > 0 else ""
             warnings.append(f"{self.path}: normalised {len(self.normalized)} non-unit quaternion(s) "
                             f"on line(s) {listed}{more}")
-        return PoseTable(names=self.names, q=q, t=arr[:, :3].copy(), source=str(self.path),
+        return PoseTable(names=self.names, q=q, t=t, source=str(self.path),
                          lines=self.lines, normalized_lines=[ln for ln, _ in self.normalized],
                          warnings=warnings, extra=extra or {})
 
 
-def _read_text(path) -> tuple[Path, str]:
+def read_text(path) -> tuple[Path, str]:
+    """``(path, text)`` of a UTF-8 text file, a leading byte-order mark removed.
+
+    Editors on Windows write the mark; kept, it would become part of the first frame's name.
+    """
     path = Path(path)
     if not path.exists():
         raise TransCampError(f"{path}: no such file")
     if not path.is_file():
         raise TransCampError(f"{path}: not a file")
     try:
-        return path, path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise TransCampError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    return path, text.removeprefix(BOM)
 
 
-def read_poses(path) -> PoseTable:
-    """Read a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, w-first).
+def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD) -> PoseTable:
+    """Read a whitespace table of one pose per line whose columns ``fields`` names.
 
-    Blank lines and ``#`` comments (whole line, or from a ``#`` token to the end) are ignored.
+    The first column is the frame name; ``tx ty tz`` and ``qw qx qy qz`` may stand in any order
+    (``"timestamp tx ty tz qx qy qz qw"`` reads a w-last file); other named columns must be
+    present and are ignored. Blank lines and ``#`` comments (whole line, or from a ``#`` token
+    to the end) are skipped.
     """
-    path, text = _read_text(path)
-    builder = _TableBuilder(path)
-    labels = POSE_FIELDS.split()[1:]
+    columns = fields.split()
+    t_cols = [columns.index(c) for c in _T_COLUMNS]
+    q_cols = [columns.index(c) for c in _Q_COLUMNS]
+    path, text = read_text(path)
+    builder = TableBuilder(path, convention)
+    labels = list(_T_COLUMNS + _Q_COLUMNS)
     for lineno, raw in enumerate(text.splitlines(), start=1):
         tokens = raw.split()
         for k, tok in enumerate(tokens):
@@ -156,10 +201,18 @@ def read_poses(path) -> PoseTable:
                 break
         if not tokens:
             continue
-        if len(tokens) != 8:
-            raise builder.error(lineno, f"expected 8 fields `{POSE_FIELDS}`, got {len(tokens)}")
-        builder.add(lineno, tokens[0], tokens[1:], labels)
+        if len(tokens) != len(columns):
+            raise builder.error(lineno, f"expected {len(columns)} fields `{fields}`, got {len(tokens)}")
+        builder.add(lineno, tokens[0], [tokens[i] for i in t_cols + q_cols], labels)
     return builder.build()
+
+
+def read_poses(path) -> PoseTable:
+    """Read a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, w-first).
+
+    Blank lines and ``#`` comments (whole line, or from a ``#`` token to the end) are ignored.
+    """
+    return read_columns(path, POSE_FIELDS)
 
 
 def _format_float(v: float) -> str:
@@ -204,7 +257,7 @@ def read_pose_csv(path) -> PoseTable:
     ``q`` the **world-to-camera** rotation - use :func:`cambridge_to_camera_to_world`. The only
     changes are those that keep the rotation: unit norm (reported) and the sign ``w >= 0``.
     """
-    path, text = _read_text(path)
+    path, text = read_text(path)
     reader = csv.reader(text.splitlines())
     header = next(reader, None)
     if header is None:
@@ -212,7 +265,7 @@ def read_pose_csv(path) -> PoseTable:
     header = [h.strip() for h in header]
     if tuple(header) != CSV_COLUMNS:
         raise TransCampError(f"{path}:1: expected header {','.join(CSV_COLUMNS)}, got {','.join(header)}")
-    builder = _TableBuilder(path)
+    builder = TableBuilder(path)
     extra: dict[str, list[str]] = {"scene": [], "split": [], "seq": []}
     for lineno, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):

@@ -1,7 +1,9 @@
-"""``transcamp score``: compare a predicted poses file with a ground-truth poses file.
+"""``transcamp score``: compare predicted poses with ground truth, each in its own format.
 
-Prints median/mean errors, recall per threshold and the bookkeeping (missing, ignored and
-normalised frames); with ``--out DIR`` also writes ``metrics.json``, ``per_frame.csv``,
+Both sides are read as their projects write them (``--pred-format``, ``--gt-format``, default
+``auto``; see :mod:`transcamp.formats`) and converted to camera-to-world before any error is
+computed. Prints median/mean errors, recall per threshold and the bookkeeping (missing, ignored
+and normalised frames); with ``--out DIR`` also writes ``metrics.json``, ``per_frame.csv``,
 ``cdf.png`` and ``trajectory.png`` there. Without ``--out`` nothing is written.
 """
 
@@ -9,22 +11,30 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
+import unicodedata
 from pathlib import Path
 
 import numpy as np
 
 from transcamp.errors import TransCampError
+from transcamp.formats import AUTO, FORMAT_CHOICES, read_table
+from transcamp.io import check_output_dir, write_atomic_text
 from transcamp.metrics import DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
 from transcamp.plots import plot_cdf, plot_trajectory
-from transcamp.posefile import read_poses
+from transcamp.posefile import PoseTable
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pred", required=True, type=Path,
-                        help="predicted poses file `name tx ty tz qw qx qy qz` (camera-to-world)")
-    parser.add_argument("--gt", required=True, type=Path, help="ground-truth poses file, same format")
+                        help="predicted poses: a file or folder in --pred-format")
+    parser.add_argument("--gt", required=True, type=Path, help="ground-truth poses: a file or folder in --gt-format")
+    parser.add_argument("--pred-format", default=AUTO, choices=FORMAT_CHOICES,
+                        help="format of --pred, as its project writes it (default: auto, when only one fits)")
+    parser.add_argument("--gt-format", default=AUTO, choices=FORMAT_CHOICES,
+                        help="format of --gt (default: auto)")
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for metrics.json, per_frame.csv, cdf.png, trajectory.png "
                              "(default: print only)")
@@ -70,15 +80,31 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def name_normalisation_mismatches(pred: PoseTable, gt: PoseTable) -> list[tuple[str, str]]:
+    """``(predicted, ground-truth)`` names that differ only in Unicode normalisation (NFC vs NFD)."""
+    gt_names = set(gt.names)
+    by_nfc = {unicodedata.normalize("NFC", n): n for n in gt.names}
+    return [(n, by_nfc[key]) for n in pred.names
+            if n not in gt_names and (key := unicodedata.normalize("NFC", n)) in by_nfc]
+
+
+def _normalisation_warning(pred: PoseTable, pairs: list[tuple[str, str]]) -> str:
+    p, g = pairs[0]
+    return (f"{pred.source}: {len(pairs)} predicted name(s) differ from a ground-truth name only in Unicode "
+            f"normalisation, so they do not match (e.g. {ascii(p)} vs {ascii(g)}); write both files with the "
+            "same normalisation (NFC)")
+
+
 def _write_outputs(out: Path, args, summary: dict, rows: list[dict], pred, gt) -> None:
     out.mkdir(parents=True, exist_ok=True)
     record = dict(summary, pred=str(args.pred), gt=str(args.gt))
-    (out / "metrics.json").write_text(json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
-    with open(out / "per_frame.csv", "w", newline="", encoding="utf-8") as fh:
-        writer = csv.DictWriter(fh, fieldnames=["name", "translation_error", "rotation_error_deg", "missing"])
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({**r, "missing": int(r["missing"])})
+    write_atomic_text(out / "metrics.json", json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
+    buffer = io.StringIO(newline="")
+    writer = csv.DictWriter(buffer, fieldnames=["name", "translation_error", "rotation_error_deg", "missing"])
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({**r, "missing": int(r["missing"])})
+    write_atomic_text(out / "per_frame.csv", buffer.getvalue())
     predicted = [r for r in rows if not r["missing"]]
     te = np.array([r["translation_error"] for r in predicted])
     re_deg = np.array([r["rotation_error_deg"] for r in predicted])
@@ -92,18 +118,27 @@ def _write_outputs(out: Path, args, summary: dict, rows: list[dict], pred, gt) -
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out is not None:
+        check_output_dir(args.out, "--out")
     thresholds = parse_thresholds(args.thresholds)
-    gt = read_poses(args.gt)
-    pred = read_poses(args.pred)
+    gt, gt_format = read_table(args.gt, args.gt_format, option="--gt-format")
+    pred, pred_format = read_table(args.pred, args.pred_format, option="--pred-format")
     summary, rows = score_tables(pred, gt, thresholds, units=args.units)
+    mismatched = name_normalisation_mismatches(pred, gt)
     if summary["num_predicted"] == 0:
+        hint = f"; {_normalisation_warning(pred, mismatched)}" if mismatched else ""
         raise TransCampError(f"{args.pred}: no predicted frame name matches {args.gt} "
-                             f"(e.g. {pred.names[0]!r} vs {gt.names[0]!r})")
+                             f"(e.g. {pred.names[0]!r} vs {gt.names[0]!r}){hint}")
+    if mismatched:
+        summary["warnings"].append(_normalisation_warning(pred, mismatched))
     for w in summary["warnings"]:
         print(f"transcamp score: warning: {w}", file=sys.stderr)
-    print(f"transcamp score: {args.pred} vs {args.gt}")
+    print(f"transcamp score: {args.pred} ({pred_format}) vs {args.gt} ({gt_format})")
     print(format_summary(summary))
     if args.out is not None:
-        _write_outputs(args.out, args, summary, rows, pred, gt)
+        try:
+            _write_outputs(args.out, args, summary, rows, pred, gt)
+        except OSError as exc:
+            raise TransCampError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
         print(f"wrote {args.out / 'metrics.json'}, per_frame.csv, cdf.png, trajectory.png")
     return 0

@@ -200,7 +200,7 @@ def test_nerf_variants_and_bad_input(tmp_path):
     assert [f.split for f in ds.frames] == ["train", "test"]
     bad = {"fl_x": 5, "frames": [{"file_path": "train/r_0.png", "transform_matrix": [[1, 0, 0], [0, 1, 0]]}]}
     (tmp_path / "transforms.json").write_text(json.dumps(bad))
-    with pytest.raises(TransCampError, match=r"transforms.json: frames\[0\] transform_matrix has shape"):
+    with pytest.raises(TransCampError, match=r"transforms.json: frames\[0\]: transform_matrix must be a 4x4 array"):
         load_dataset("nerf", tmp_path)
     (tmp_path / "transforms.json").write_text("{\"frames\": [\n oops")
     with pytest.raises(TransCampError, match=r"transforms.json:2: invalid JSON"):

@@ -51,3 +51,51 @@ def test_official_layout_and_bad_input(tmp_path):
     pose_file.write_text("\n".join(lines[:3]) + "\n")
     with pytest.raises(TransCampError, match=r"has 3 poses but .*image_0 has 4 images"):
         load_dataset("kitti", tmp_path, scene="07")
+
+
+def test_times_and_calib_errors(tmp_path):
+    write_official(tmp_path)
+    times = tmp_path / "sequences" / "07" / "times.txt"
+    times.write_text("0.0\n0.1\nnoon\n0.3\n")
+    with pytest.raises(TransCampError, match=r"times.txt:3: not a number"):
+        load_dataset("kitti", tmp_path, scene="07")
+    times.write_text("0.0 0.1\n0.2\n0.3\n0.4\n")
+    with pytest.raises(TransCampError, match=r"times.txt:1: expected 1 numbers, found 2"):
+        load_dataset("kitti", tmp_path, scene="07")
+    times.unlink()
+    calib = tmp_path / "sequences" / "07" / "calib.txt"
+    calib.write_text("P1: 500 0 6 0 0 500 2 0 0 0 1 0\n")
+    with pytest.raises(TransCampError, match=r"calib.txt: no P0 projection matrix"):
+        load_dataset("kitti", tmp_path, scene="07")
+    calib.write_text("P0: 500 0 6 0 0 500 2 0 1 0 1 0\n")
+    with pytest.raises(TransCampError, match=r"calib.txt:1: the left 3x3 block of P0 is not a camera matrix K"):
+        load_dataset("kitti", tmp_path, scene="07")
+
+
+def test_colour_camera_uses_P2_and_its_centre(tmp_path):
+    """image_2 (left colour camera): K from P2, pose moved to camera 2's centre; P2 maps a world point
+    (through camera 0's pose) to the same pixel as the frame's K and pose."""
+    seq = tmp_path / "sequences" / "00"
+    (seq / "image_2").mkdir(parents=True)
+    for i in range(2):
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.zeros((4, 12, 3), np.uint8))
+    P0 = np.array([[718.856, 0, 607.1928, 0], [0, 718.856, 185.2157, 0], [0, 0, 1, 0]])
+    P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887],
+                   [0, 0, 1, 0.003779761]])  # KITTI odometry sequence 00
+    (seq / "calib.txt").write_text("".join(f"P{k}: {' '.join(map(repr, P.ravel().tolist()))}\n"
+                                           for k, P in ((0, P0), (1, P0), (2, P2), (3, P2))))
+    c2w0 = np.eye(4)
+    c2w0[:3, :3] = poses.quat_to_matrix(poses.quat_normalize(np.array([0.9, 0.1, -0.3, 0.2])))
+    c2w0[:3, 3] = [1.0, -0.5, 3.0]
+    (tmp_path / "poses").mkdir()
+    (tmp_path / "poses" / "00.txt").write_text(
+        "\n".join(" ".join(map(repr, M[:3].ravel().tolist())) for M in (np.eye(4), c2w0)) + "\n")
+    f = load_dataset("kitti", tmp_path, scene="00").frames[1]
+    assert f.name == "image_2/000001.png" and np.allclose(f.K, P2[:, :3])
+    X = c2w0[:3, :3] @ [2.0, -1.0, 15.0] + c2w0[:3, 3]  # a world point 15 m ahead of camera 0
+    x0 = np.linalg.inv(c2w0) @ np.r_[X, 1.0]
+    seen = P2 @ x0
+    R = poses.quat_to_matrix(f.q)
+    x2 = R.T @ (X - f.t)
+    assert np.allclose((f.K @ x2)[:2] / x2[2], seen[:2] / seen[2], atol=1e-6)
+    assert 0.05 < np.linalg.norm(f.t - c2w0[:3, 3]) < 0.07  # ~6 cm between the grey and colour cameras

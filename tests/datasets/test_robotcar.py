@@ -109,3 +109,41 @@ def test_missing_traversal_and_bad_ins(loop):
     ins.write_text("timestamp,northing\n1,2\n")
     with pytest.raises(TransCampError, match=r"ins.csv:1: header lacks column\(s\) easting"):
         load_dataset("robotcar", loop / "loop", split_every=3)
+
+
+SDK_MODEL = ("983.044006 983.044006 643.646973 493.378998\n"  # fx fy cx cy, then G_camera_image
+             "0 0 1 0\n1 0 0 0\n0 1 0 0\n0 0 0 1\n")
+
+
+def test_sdk_camera_model_gives_K(loop):
+    with pytest.warns(UserWarning, match=r"no models/stereo_narrow_left.txt in .*: K is None, so two-view edges and "
+                                         r"pose refinement are off"):
+        ds = load_dataset("robotcar", loop, scene="loop")
+    assert all(f.K is None for f in ds.frames)
+    (loop / "models").mkdir()
+    (loop / "models" / "stereo_narrow_left.txt").write_text(SDK_MODEL)
+    ds = load_dataset("robotcar", loop, scene="loop")
+    f = ds.split("train")[2]
+    s = np.array([8 / 1280, 6 / 960, 1.0])  # the fixture's 8x6 images are the 1280x960 ones downscaled
+    assert np.allclose(f.K, np.diag(s) @ [[983.044006, 0, 643.646973], [0, 983.044006, 493.378998], [0, 0, 1]])
+    assert f.distortion is None
+    yaw = 0.25  # a point 10 m ahead of the vehicle, 1 m to its right, 0.5 m below the camera
+    X = f.t + 10 * np.array([np.cos(yaw), np.sin(yaw), 0]) + np.array([-np.sin(yaw), np.cos(yaw), 0]) + [0, 0, 0.5]
+    x_cam = poses.quat_to_matrix(f.q).T @ (X - f.t)
+    uv = (f.K @ x_cam)[:2] / x_cam[2]
+    assert np.allclose(uv, s[:2] * [643.646973 + 983.044006 * 0.1, 493.378998 + 983.044006 * 0.05])
+    (loop / "models" / "stereo_narrow_left.txt").write_text("983 983 643\n")
+    with pytest.raises(TransCampError, match=r"stereo_narrow_left.txt:1: expected 4 numbers, found 3"):
+        load_dataset("robotcar", loop, scene="loop")
+
+
+def test_duplicate_and_bad_timestamps(loop):
+    stamps = loop / "loop" / "2014-06-26-08-53-56" / "stereo.timestamps"
+    lines = stamps.read_text().splitlines()
+    stamps.write_text("\n".join(lines + [lines[2]]) + "\n")
+    with pytest.raises(TransCampError, match=r"stereo.timestamps:11: timestamp \d+ is listed twice \(also line 3\)"):
+        load_dataset("robotcar", loop, scene="loop")
+    for bad in ("1_403_772_836_000_000 1", "99999999999999999999 1", "-5 1"):
+        stamps.write_text("\n".join(lines[:3] + [bad]) + "\n")
+        with pytest.raises(TransCampError, match=r"stereo.timestamps:4: (expected an integer|.* out of range)"):
+            load_dataset("robotcar", loop, scene="loop")

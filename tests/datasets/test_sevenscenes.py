@@ -8,6 +8,7 @@ import pytest
 
 from transcamp import poses
 from transcamp.datasets import load_dataset, sevenscenes
+from transcamp.datasets.common import DatasetWarning
 from transcamp.errors import TransCampError
 
 
@@ -20,17 +21,17 @@ def test_stairs_sample(shared_data):
     f = ds.split("test")[0]
     M = np.loadtxt(shared_data / "7scenes_sample/stairs/seq-01/frame-000000.pose.txt")
     assert np.allclose(poses.quat_to_matrix(f.q), M[:3, :3], atol=1e-4) and np.allclose(f.t, M[:3, 3])
-    assert np.allclose(f.K, sevenscenes.KINECT_K) and f.q[0] >= 0
+    assert np.allclose(f.K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]]) and f.q[0] >= 0  # the colour camera's
     ds4 = load_dataset("7scenes", shared_data / "7scenes_sample/stairs", split_every=3)
     assert [f.index for f in ds4.split("test")] == [2, 2, 2, 2]
 
 
-def write_scene(root, seqs=(1, 2), frames=3, train=(1,), test=(2,)):
+def write_scene(root, seqs=(1, 2), frames=3, train=(1,), test=(2,), size=(8, 6)):
     for s in seqs:
         for i in range(frames):
             d = root / f"seq-{s:02d}"
             d.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(d / f"frame-{i:06d}.color.png"), np.zeros((6, 8, 3), np.uint8))
+            cv2.imwrite(str(d / f"frame-{i:06d}.color.png"), np.zeros((size[1], size[0], 3), np.uint8))
             M = np.eye(4)
             M[:3, 3] = [s, i, 0]
             np.savetxt(d / f"frame-{i:06d}.pose.txt", M)
@@ -84,3 +85,52 @@ def test_missing_sequence_missing_image_empty_split(tmp_path):
     (tmp_path / "TestSplit.txt").write_text("seq2\n")
     with pytest.raises(TransCampError, match=r"TestSplit.txt: expected entries like 'sequence1'"):
         load_dataset("7scenes", tmp_path)
+
+
+def test_colour_intrinsics_project_a_known_point(tmp_path):
+    """Default K is the colour camera's (525 at 640x480), scaled to images stored at 320x240."""
+    write_scene(tmp_path, size=(320, 240))
+    ds = load_dataset("7scenes", tmp_path)
+    f = ds.frames[4]  # seq-02/frame-000001: identity rotation, centre (2, 1, 0)
+    assert np.allclose(sevenscenes.COLOR_K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])
+    assert np.allclose(sevenscenes.DEPTH_K[0, 0], 585)
+    X = np.array([2.3, 0.8, 1.5])  # world point, 0.3 m right, 0.2 m up, 1.5 m ahead of that camera
+    x_cam = poses.quat_to_matrix(f.q).T @ (X - f.t)
+    uv = (f.K @ x_cam)[:2] / x_cam[2]
+    expected = 0.5 * np.array([320 + 525 * 0.3 / 1.5, 240 - 525 * 0.2 / 1.5])  # in the 640x480 image, halved
+    assert np.allclose(uv, expected) and f.distortion is None
+    (tmp_path / "seq-01/frame-000000.color.png").write_bytes(cv2.imencode(".png", np.zeros((240, 300, 3)))[1])
+    with pytest.raises(TransCampError, match=r"7scenes colour intrinsics \(640x480\).*frame-000000.color.png is 300"):
+        load_dataset("7scenes", tmp_path)
+
+
+def test_sequence_in_both_splits(tmp_path):
+    write_scene(tmp_path, seqs=(1, 2, 3), train=(1, 2), test=(3, 2))
+    with pytest.raises(TransCampError, match=r"TestSplit.txt:2: seq-02 is in the test split but also in the train "
+                                             r"split \(.*TrainSplit.txt:2\)"):
+        load_dataset("7scenes", tmp_path)
+
+
+def test_transposed_pose_and_bad_bottom_row(tmp_path):
+    write_scene(tmp_path)
+    pose = tmp_path / "seq-02/frame-000001.pose.txt"
+    M = np.loadtxt(pose)
+    np.savetxt(pose, M.T)  # translation (2, 1, 0) in the bottom row
+    with pytest.raises(TransCampError, match=r"frame-000001.pose.txt: the bottom row of a 4x4 pose must be 0 0 0 1, "
+                                             r"found 2 1 0 1 \(transposed"):
+        load_dataset("7scenes", tmp_path)
+    M[3] = 9
+    np.savetxt(pose, M)
+    with pytest.raises(TransCampError, match=r"frame-000001.pose.txt: the bottom row .* found 9 9 9 9"):
+        load_dataset("7scenes", tmp_path)
+
+
+def test_truncated_image_is_unreadable(tmp_path):
+    write_scene(tmp_path)
+    image = tmp_path / "seq-01/frame-000002.color.png"
+    image.write_bytes(image.read_bytes()[:-20])
+    with pytest.raises(TransCampError, match=r"frame-000002.color.png is unreadable: the PNG data has no IEND"):
+        load_dataset("7scenes", tmp_path)
+    with pytest.warns(DatasetWarning, match="unreadable images skipped: 1"):
+        ds = load_dataset("7scenes", tmp_path, skip_unreadable=True)
+    assert ds.skipped == ["seq-01/frame-000002.color.png"] and len(ds.frames) == 5

@@ -34,7 +34,7 @@ def load_dataset(format: str, root, scene: str | None = None, split_every: int |
     """Read a dataset from disk with its train/test split assigned to every frame."""
     if format not in FORMATS:
         raise TransCampError(f"unknown --format {format!r}: choose from {', '.join(FORMATS)}")
-    root = Path(root).expanduser()
+    root = Path(root).expanduser().absolute()  # frames carry absolute image paths
     if not root.is_dir():
         raise TransCampError(f"--root {root} is not a folder")
     module = importlib.import_module(FORMATS[format])

@@ -14,7 +14,9 @@ from transcamp.errors import TransCampError
 class Frame:
     """One image with its camera-to-world pose (w-first unit quaternion, w >= 0; camera centre).
 
-    Camera axes are OpenCV's (x right, y down, z forward) for every format.
+    Camera axes are OpenCV's (x right, y down, z forward) for every format. ``K`` describes the
+    image as stored on disk; ``distortion`` holds its OpenCV coefficients ``(k1, k2, p1, p2[, k3])``
+    (8 for COLMAP's FULL_OPENCV) for that ``K``, or None (none known, or a pinhole camera).
     """
 
     name: str
@@ -26,6 +28,7 @@ class Frame:
     split: str
     K: np.ndarray | None = None
     timestamp: float | None = None
+    distortion: np.ndarray | None = None
 
 
 @dataclass

@@ -3,10 +3,13 @@
 Layouts: ``ROOT/poses.txt`` + ``ROOT/calib.txt`` + images in ``ROOT/image_0/`` (official
 left grey camera; ``image_l/`` and ``image_2/`` are accepted too), or the official tree
 ``ROOT/sequences/SCENE/{calib.txt,image_0/,times.txt}`` with ``ROOT/poses/SCENE.txt``.
-Pose convention: one row-major 3x4 **camera-to-world** matrix per line (left camera, OpenCV
-axes, metres; first pose = identity), used as is. Intrinsics: ``P0`` of ``calib.txt``
-(``P0: ...`` or a bare line of 12 numbers). Images are matched to poses by order (sorted by
-name); a different count is an error. No official split: every 5th frame is test.
+Pose convention: one row-major 3x4 **camera-to-world** matrix per line of the left grey camera
+(camera 0; OpenCV axes, metres; first pose = identity). Intrinsics: ``P0`` of ``calib.txt``
+(``P0: ...`` or the first bare line of 12 numbers) for ``image_0``/``image_l``. For the left colour
+camera ``image_2`` K is ``P2``'s and each pose is moved to camera 2's centre (``P2 = K [I | t]`` of
+the rectified rig: the centre is ``-t`` in camera 0's axes, a few centimetres to the side). Images are
+matched to poses by order (sorted by name); a different count is an error. ``times.txt`` holds one
+timestamp (seconds) per line. No official split: every 5th frame is test.
 """
 
 from __future__ import annotations
@@ -15,12 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from transcamp import poses as poses_mod
 from transcamp.datasets import common
 from transcamp.datasets.frame import Dataset, Frame
 from transcamp.errors import TransCampError
 
 DEFAULT_SPLIT_EVERY = 5
 IMAGE_DIRS = ("image_0", "image_l", "image_2")
+CAMERA_OF_DIR = {"image_0": 0, "image_l": 0, "image_2": 2}
 
 
 def read_poses(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -40,18 +45,55 @@ def read_poses(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def read_calib(path: Path) -> np.ndarray:
-    """K of camera 0 from a calib.txt (first line, or the one starting ``P0:``)."""
-    lines = [ln for ln in common.read_lines(path) if ln.strip()]
-    for lineno, line in enumerate(lines, 1):
+def read_projection(path: Path, camera: int = 0) -> tuple[np.ndarray, int]:
+    """(3x4 ``P<camera>``, its line) of a calib.txt: the line ``P<camera>: ...``, or else the
+    ``camera``-th bare line of 12 numbers."""
+    bare = 0
+    for lineno, line in enumerate(common.read_lines(path), 1):
         tokens = line.split()
+        if not tokens:
+            continue
         if tokens[0].endswith(":"):
-            if tokens[0] != "P0:":
+            if tokens[0] != f"P{camera}:":
                 continue
             tokens = tokens[1:]
+        elif bare != camera:
+            bare += 1
+            continue
         P = common.parse_floats(tokens, path, lineno, 12).reshape(3, 4)
-        return P[:, :3].copy()
-    raise TransCampError(f"{path}: no P0 projection matrix")
+        if not np.isfinite(P).all():
+            raise TransCampError(f"{path}:{lineno}: P{camera} has non-finite values")
+        return P, lineno
+    raise TransCampError(f"{path}: no P{camera} projection matrix")
+
+
+def read_calib(path: Path, camera: int = 0) -> np.ndarray:
+    """K of camera ``camera`` from a calib.txt (see :func:`read_projection`)."""
+    P, lineno = read_projection(path, camera)
+    K = common.check_intrinsics(P[:, :3], f"{path}:{lineno}")
+    if abs(K[1, 0]) + abs(K[2, 0]) + abs(K[2, 1]) > 1e-9 or K[2, 2] != 1:
+        raise TransCampError(f"{path}:{lineno}: the left 3x3 block of P{camera} is not a camera matrix K")
+    return K.copy()
+
+
+def camera_offset(path: Path, camera: int) -> np.ndarray:
+    """Centre of camera ``camera`` in camera 0's axes (rectified rig: ``P = K [I | t]``, centre ``-t``)."""
+    P, _ = read_projection(path, camera)
+    return -np.linalg.solve(read_calib(path, camera), P[:, 3])
+
+
+def read_times(path: Path) -> list[float]:
+    """One timestamp (seconds) per line of a times.txt."""
+    out = []
+    for lineno, line in enumerate(common.read_lines(path), 1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        value = float(common.parse_floats(tokens, path, lineno, 1)[0])
+        if not np.isfinite(value):
+            raise TransCampError(f"{path}:{lineno}: the timestamp is not finite")
+        out.append(value)
+    return out
 
 
 def _layout(root: Path, scene: str | None) -> tuple[Path, Path, Path]:
@@ -78,10 +120,14 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
         raise TransCampError(f"kitti: {pose_file} has {len(poses)} poses but {image_dir} has {len(images)} images")
     times = None
     if (seq_dir / "times.txt").exists():
-        times = [float(x) for x in (seq_dir / "times.txt").read_text().split()]
+        times = read_times(seq_dir / "times.txt")
         if len(times) != len(poses):
             raise TransCampError(f"kitti: {seq_dir / 'times.txt'} has {len(times)} entries, expected {len(poses)}")
-    K = read_calib(calib_file)
+    camera = CAMERA_OF_DIR[image_dir.name]
+    K = read_calib(calib_file, camera)
+    if camera != 0:  # poses are camera 0's: move each to this camera's centre
+        offset = camera_offset(calib_file, camera)
+        poses = [(q, t + poses_mod.quat_to_matrix(q) @ offset) for q, t in poses]
     sequence = scene or ""
     frames: list[Frame] = []
     skipped: list[str] = []

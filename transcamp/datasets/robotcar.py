@@ -12,19 +12,24 @@ position, slerp for orientation) and turned into camera-to-world poses in OpenCV
 (x right, y down, z forward) by the fixed axis permutation :data:`R_VEHICLE_CAMERA`; like MapNet,
 the camera-INS lever arm is not applied. Positions are given relative to :data:`ORIGIN_NED`
 (a fixed point in Oxford) so that float32 keeps centimetres. Images outside the INS time range
-are dropped with a counted warning. K is None (the raw images are distorted; the SDK's
-undistortion look-up tables are not used).
+are dropped with a counted warning.
+
+Intrinsics: ``stereo/centre`` is the SDK's ``stereo_narrow_left`` camera; with the SDK's
+``models/stereo_narrow_left.txt`` (first line ``fx fy cx cy``) in ``ROOT/models/`` (or
+``ROOT/SCENE/models/``), K is read from it for the 1280x960 images (:data:`SDK_IMAGE_SIZE`, scaled
+to the images on disk). It describes the SDK's undistorted images: the raw images keep their lens
+distortion (the SDK's look-up table is not a parametric model), so ``distortion`` is None. Without
+the file K is None (with a warning): two-view edges and pose refinement are off for this dataset.
 
 Demosaicing (``io.demosaic``, which every image reader calls):
 ``cv2.cvtColor(raw, cv2.COLOR_BayerGR2RGB)``. OpenCV names a Bayer code by the colours of the
 second row's second and third pixels, so the GBRG sensor (first row G B, second row R G) is
-OpenCV's "GR" pattern; ``tests/test_datasets_robotcar.py`` checks this on a mosaic of
+OpenCV's "GR" pattern; ``tests/datasets/test_robotcar.py`` checks this on a mosaic of
 known colours.
 """
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +56,9 @@ SPLITS: dict[str, dict[str, list[str]]] = {
 R_VEHICLE_CAMERA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 ORIGIN_NED = np.array([5735000.0, 620000.0, 0.0])
 INS_COLUMNS = ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw")
+MODELS_FILE = "stereo_narrow_left.txt"  # the SDK's camera model of stereo/centre
+SDK_IMAGE_SIZE = (1280, 960)
+MAX_TIMESTAMP = 10**17  # microseconds (year ~5000): keeps differences inside int64
 
 
 def euler_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -65,31 +73,26 @@ def euler_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.
 
 def read_ins(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps [N] int64 microseconds, values [N, 6] northing easting down roll pitch yaw)."""
-    try:
-        fh = open(path, newline="")
-    except OSError as exc:
-        raise TransCampError(f"cannot read {path}: {exc.strerror or exc}") from None
-    with fh:
-        reader = csv.reader(fh)
-        header = [h.strip() for h in next(reader, [])]
-        missing = [c for c in INS_COLUMNS if c not in header]
-        if missing:
-            raise TransCampError(f"{path}:1: header lacks column(s) {', '.join(missing)}")
-        cols = [header.index(c) for c in INS_COLUMNS]
-        ts, vals = [], []
-        for lineno, row in enumerate(reader, 2):
-            if not row:
-                continue
-            if len(row) != len(header):
-                raise TransCampError(f"{path}:{lineno}: expected {len(header)} columns, found {len(row)}")
-            try:
-                ts.append(int(row[cols[0]]))
-            except ValueError:
-                raise TransCampError(f"{path}:{lineno}: bad timestamp {row[cols[0]]!r}") from None
-            v = common.parse_floats([row[c] for c in cols[1:]], path, lineno, 6)
-            if not np.isfinite(v).all():
-                raise TransCampError(f"{path}:{lineno}: non-finite INS values")
-            vals.append(v)
+    lines = common.read_lines(path)
+    header = [h.strip() for h in lines[0].split(",")] if lines else []
+    missing = [c for c in INS_COLUMNS if c not in header]
+    if missing:
+        raise TransCampError(f"{path}:1: header lacks column(s) {', '.join(missing)}")
+    cols = [header.index(c) for c in INS_COLUMNS]
+    ts, vals = [], []
+    for lineno, line in enumerate(lines[1:], 2):
+        if not line.strip():
+            continue
+        row = [c.strip() for c in line.split(",")]  # the SDK's files hold no quoted fields
+        if len(row) != len(header):
+            raise TransCampError(f"{path}:{lineno}: expected {len(header)} columns, found {len(row)}")
+        ts.append(common.parse_int(row[cols[0]], path, lineno, 0, MAX_TIMESTAMP))
+        v = common.parse_floats([row[c] for c in cols[1:]], path, lineno, 6)
+        if not np.isfinite(v).all():
+            raise TransCampError(f"{path}:{lineno}: non-finite INS values")
+        if np.abs(v[:3] - ORIGIN_NED).max() > 1e7:
+            raise TransCampError(f"{path}:{lineno}: position {v[:3].tolist()} is over 10000 km from Oxford")
+        vals.append(v)
     if len(ts) < 2:
         raise TransCampError(f"{path}: needs at least 2 INS rows, found {len(ts)}")
     t = np.array(ts, dtype=np.int64)
@@ -124,17 +127,37 @@ def interpolate_ins(ins_t: np.ndarray, ins_v: np.ndarray, times: np.ndarray):
 
 
 def read_timestamps(path: Path) -> np.ndarray:
+    """Image timestamps (microseconds, first column) of a stereo.timestamps file; duplicates are errors."""
     lines = common.read_lines(path)
-    out = []
+    out: list[int] = []
+    seen: dict[int, int] = {}
     for lineno, line in enumerate(lines, 1):
         tok = line.split()
         if not tok:
             continue
-        try:
-            out.append(int(tok[0]))
-        except ValueError:
-            raise TransCampError(f"{path}:{lineno}: bad timestamp {tok[0]!r}") from None
+        out.append(common.parse_int(tok[0], path, lineno, 0, MAX_TIMESTAMP))
+        if out[-1] in seen:
+            raise TransCampError(f"{path}:{lineno}: timestamp {out[-1]} is listed twice (also line {seen[out[-1]]})")
+        seen[out[-1]] = lineno
+    if not out:
+        raise TransCampError(f"{path}: lists no image timestamps")
     return np.array(out, dtype=np.int64)
+
+
+def read_models(*folders: Path) -> tuple[np.ndarray, str] | None:
+    """(K for :data:`SDK_IMAGE_SIZE` images, its ``file:line``) from the first ``FOLDER/models/``
+    holding :data:`MODELS_FILE`, or None."""
+    for folder in dict.fromkeys(folders):
+        path = folder / "models" / MODELS_FILE
+        if not path.exists():
+            continue
+        lines = [(i, ln.split()) for i, ln in enumerate(common.read_lines(path), 1) if ln.strip()]
+        if not lines:
+            raise TransCampError(f"{path}: empty (expected 'fx fy cx cy' on the first line)")
+        lineno, tokens = lines[0]
+        source = f"{path}:{lineno}"
+        return common.check_intrinsics(common.pinhole(*common.parse_floats(tokens, path, lineno, 4)), source), source
+    return None
 
 
 def _traversal_root(root: Path, scene: str | None) -> Path:
@@ -156,6 +179,10 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
         split_of = {s: "" for s in on_disk}
     else:
         raise TransCampError(f"robotcar: no traversal folders (with stereo.timestamps) in {base}")
+    models = read_models(base, root)
+    if models is None:
+        common.warn(f"robotcar: no models/{MODELS_FILE} in {base}: K is None, so two-view edges and pose "
+                    "refinement are off (copy the RobotCar SDK's models/ folder there for K)")
     frames: list[Frame] = []
     skipped: list[str] = []
     dropped: list[str] = []
@@ -167,17 +194,24 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
         ins_t, ins_v = read_ins(ins_path)
         times = read_timestamps(seq_dir / "stereo.timestamps")
         inside = (times >= ins_t[0]) & (times <= ins_t[-1])
+        if len(times) and not inside.any():
+            raise TransCampError(f"robotcar: no image time of {seq_dir / 'stereo.timestamps'} lies in the time "
+                                 f"range of {ins_path} ({ins_t[0]} to {ins_t[-1]})")
         dropped += [f"{seq}/stereo/centre/{t}.png" for t in times[~inside]]
         positions = np.nonzero(inside)[0]
         q, t = interpolate_ins(ins_t, ins_v, times[inside])
         for k, pos in enumerate(positions):
             name = f"{seq}/stereo/centre/{times[pos]}.png"
             image = seq_dir / "stereo" / "centre" / f"{times[pos]}.png"
-            if not common.check_image(image, skip_unreadable, skipped, name,
-                                      context=str(seq_dir / "stereo.timestamps")):
+            size = common.check_image(image, skip_unreadable, skipped, name,
+                                      context=str(seq_dir / "stereo.timestamps"))
+            if size is None:
                 continue
+            K = None if models is None else common.scale_intrinsics(
+                models[0], SDK_IMAGE_SIZE, size, f"{models[1]} (for {SDK_IMAGE_SIZE[0]}x{SDK_IMAGE_SIZE[1]} images)",
+                image)
             frames.append(Frame(name=name, image=image, q=q[k], t=t[k], sequence=seq, index=int(pos),
-                                split=split_of[seq] if official_split else "",
+                                split=split_of[seq] if official_split else "", K=K,
                                 timestamp=float(times[pos]) * 1e-6))
     common.warn_left_out("frames dropped outside the INS time range", dropped, base)
     common.warn_left_out("unreadable images skipped", skipped, base)

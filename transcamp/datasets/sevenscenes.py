@@ -3,9 +3,14 @@
 Layout: ``SCENE/seq-XX/frame-XXXXXX.color.png`` (or ``.color.jpg``) with
 ``frame-XXXXXX.pose.txt``, and ``SCENE/TrainSplit.txt`` / ``TestSplit.txt`` listing
 ``sequenceN`` (N = XX). Pose convention: each pose file is a 4x4 **camera-to-world** matrix
-(KinectFusion, metres, OpenCV camera axes) — used as is. Poses with non-finite values (a few
-official frames hold ``inf``) are dropped with a counted warning. Intrinsics: the Kinect default
-(fx = fy = 585, cx = 320, cy = 240 at 640x480) unless ``SCENE/intrinsics.txt`` holds a 3x3 matrix.
+(KinectFusion, metres, OpenCV camera axes) — used as is. KinectFusion tracked the *depth*
+camera; the colour camera sits a few centimetres from it and the two were never calibrated, so,
+as DSAC*, ACE and hloc do, the poses are used as the colour camera's. Poses with non-finite values
+(a few official frames hold ``inf``) are dropped with a counted warning. A sequence listed in both
+split files is an error. Intrinsics: the colour camera's as the field reads them,
+:data:`COLOR_K` (fx = fy = 525, cx = 320, cy = 240 at 640x480; DSAC*/ACE ``setup_7scenes.py``,
+hloc), scaled to the size of the images on disk; 585 (:data:`DEPTH_K`) is the depth camera's
+focal length. ``SCENE/intrinsics.txt`` (a 3x3 matrix of the images as stored) overrides it.
 Frame names are relative to the scene folder: ``seq-01/frame-000000.color.png``.
 """
 
@@ -14,14 +19,14 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import numpy as np
-
 from transcamp.datasets import common
 from transcamp.datasets.frame import Dataset, Frame
-from transcamp.datasets.splits import check_sequences_exist, read_sequence_list
+from transcamp.datasets.splits import check_disjoint, check_sequences_exist, read_sequence_entries
 from transcamp.errors import TransCampError
 
-KINECT_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+COLOR_K = common.pinhole(525.0, 525.0, 320.0, 240.0)  # the colour images, 640x480
+COLOR_SIZE = (640, 480)
+DEPTH_K = common.pinhole(585.0, 585.0, 320.0, 240.0)  # the depth camera (KinectFusion), not the images'
 DEFAULT_SPLIT_EVERY = None  # official TrainSplit.txt / TestSplit.txt
 _SEQ_RE = re.compile(r"^sequence(\d+)$")
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
@@ -48,18 +53,21 @@ def _sequence_name(entry: str, path: Path) -> str:
 def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
          official_split: bool = True) -> Dataset:
     folder = scene_dir(Path(root), scene)
-    K = common.read_matrix(folder / "intrinsics.txt", 3, 3) if (folder / "intrinsics.txt").exists() else KINECT_K
+    K_file = folder / "intrinsics.txt"
+    K_given = common.check_intrinsics(common.read_matrix(K_file, 3, 3), str(K_file)) if K_file.exists() else None
     on_disk = {p.name for p in folder.glob("seq-*") if p.is_dir()}
     if official_split:
         split_of: dict[str, str] = {}
-        listed = {}
+        listed: dict[str, dict[str, str]] = {}
         for split, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
             path = folder / fname
             if not path.exists():
                 raise TransCampError(f"7scenes: {path} is missing (or pass --split-every K)")
-            listed[split] = [_sequence_name(e, path) for e in read_sequence_list(path)]
+            listed[split] = {_sequence_name(e, path): f"{path}:{i}" for i, e in read_sequence_entries(path)}
             split_of.update({s: split for s in listed[split]})
-        check_sequences_exist(listed, on_disk, f"7scenes {folder}")
+        check_disjoint(listed)
+        for split, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
+            check_sequences_exist({split: list(listed[split])}, on_disk, f"7scenes {folder / fname}")
     else:
         split_of = {s: "" for s in on_disk}
     frames: list[Frame] = []
@@ -76,9 +84,11 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
             pose = common.read_matrix_pose(pose_path, image, name, skip_unreadable, skipped, dropped)
             if pose is None:
                 continue
-            q, t = pose
+            q, t, size = pose
+            K = K_given.copy() if K_given is not None else common.scale_intrinsics(
+                COLOR_K, COLOR_SIZE, size, f"7scenes colour intrinsics (640x480) for {folder}", image)
             frames.append(Frame(name=name, image=image, q=q, t=t, sequence=seq, index=int(m.group(1)),
-                                split=split_of[seq], K=K.copy()))
+                                split=split_of[seq], K=K))
     common.warn_left_out("frames dropped for non-finite poses", dropped, folder)
     common.warn_left_out("unreadable images skipped", skipped, folder)
     return Dataset(format="7scenes", root=folder, scene=scene, units="m", frames=frames,

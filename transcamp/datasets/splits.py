@@ -28,14 +28,30 @@ def every_kth(frames: list[Frame], k: int) -> list[Frame]:
     return frames
 
 
+def read_sequence_entries(path: Path) -> list[tuple[int, str]]:
+    """``(line number, name)`` listed one per line (``#`` comments and blank lines ignored)."""
+    lines = common.read_lines(path, "split file")
+    entries = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(lines, 1)]
+    entries = [(i, n) for i, n in entries if n]
+    if not entries:
+        raise TransCampError(f"split file {path} lists no sequences")
+    return entries
+
+
 def read_sequence_list(path: Path) -> list[str]:
     """Names listed one per line (``#`` comments and blank lines ignored)."""
-    lines = common.read_lines(path, "split file")
-    names = [ln.split("#", 1)[0].strip() for ln in lines]
-    names = [n for n in names if n]
-    if not names:
-        raise TransCampError(f"split file {path} lists no sequences")
-    return names
+    return [n for _, n in read_sequence_entries(path)]
+
+
+def check_disjoint(listed: dict[str, dict[str, str]]) -> None:
+    """Raise when a name is in two splits; ``listed`` maps split -> {name: where it is listed}."""
+    seen: dict[str, tuple[str, str]] = {}
+    for split, names in listed.items():
+        for name, source in names.items():
+            if name in seen and seen[name][0] != split:
+                raise TransCampError(f"{source}: {name} is in the {split} split but also in the {seen[name][0]} "
+                                     f"split ({seen[name][1]}); a sequence or image belongs to one split")
+            seen.setdefault(name, (split, source))
 
 
 def check_sequences_exist(listed: dict[str, list[str]], available: set[str], source: str) -> None:

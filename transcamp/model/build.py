@@ -11,7 +11,7 @@ import torch
 
 from transcamp.config import trains_backbone
 from transcamp.errors import TransCampError
-from transcamp.model.network import build_model
+from transcamp.model.network import ModelConfig, build_model
 from transcamp.model.retrieval import RetrievalLocalizer
 
 _BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "train_bn", "feature_dim")
@@ -25,6 +25,17 @@ def model_config(cfg: dict) -> dict:
         raise TransCampError(f"config: model.{clash[0]}: the backbone is set in the backbone section "
                              "(backbone.name, backbone.weights, backbone.freeze)")
     return mc
+
+
+def check_model_section(cfg: dict) -> None:
+    """Types and values of the ``model`` section, before any data is loaded (errors name the key)."""
+    if cfg["model"]["variant"] == "retrieval":
+        return
+    try:
+        ModelConfig.from_dict({**model_config(cfg), "variant": cfg["model"]["variant"], "backbone": "none",
+                               "feature_dim": 1})
+    except (TransCampError, TypeError) as exc:
+        raise TransCampError(f"config: model section: {exc}") from exc
 
 
 def build_network(variant: str, mc: dict, feature_dim: int, backbone: dict | None = None,

@@ -59,6 +59,14 @@ class ModelConfig:
     edge_head: str = "edge"                # "edge" | "nodes" (forced "nodes" without graph layers)
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            value, default = getattr(self, f.name), f.default
+            kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[type(default)]
+            ok = isinstance(value, bool) if isinstance(default, bool) else (
+                isinstance(value, type(default)) or (isinstance(default, float) and isinstance(value, int))
+            ) and not isinstance(value, bool)
+            if not ok:
+                raise TransCampError(f"model.{f.name}: expected {kind}, got {value!r}")
         if self.variant not in VARIANTS:
             raise TransCampError(f"unknown model variant {self.variant!r}: "
                                  f"choose one of {', '.join(VARIANTS)}")

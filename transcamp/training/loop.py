@@ -39,7 +39,7 @@ from transcamp.errors import TransCampError
 from transcamp.hardware import resolve_device
 from transcamp.loss import describe_terms, nonfinite_terms
 from transcamp.metrics import pose_errors
-from transcamp.model.build import build_network, model_config
+from transcamp.model.build import build_network, check_model_section, model_config
 from transcamp.model.retrieval import RetrievalLocalizer
 from transcamp.predict import predict_frames
 from transcamp.runs import load_checkpoint, read_weights_file, save_checkpoint, write_run_files
@@ -131,6 +131,7 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
           max_steps: int | None = None, progress: bool = True) -> TrainResult:
     """Train (or resume) the run ``run_dir`` with the resolved config ``cfg``."""
     run_dir = Path(run_dir)
+    check_model_section(cfg)
     if cfg["train"]["threads"]:
         torch.set_num_threads(int(cfg["train"]["threads"]))
     dist_info = init_distributed("cuda" if str(cfg["train"]["device"]).startswith("cuda") or (

@@ -53,8 +53,8 @@ def test_eval_agrees_with_training_validation(run_dir, tmp_path):
     """The same prediction path as the training loop's validation (inference.predict_frames)."""
     result = evaluate_run(run_dir, out_dir=tmp_path / "e", device="cpu", graph_plot=False, progress=False)
     last = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    val = [r for r in last if "val_median_translation_error" in r][-1]
-    assert result.summary["median_translation_error"] == pytest.approx(val["val_median_translation_error"], abs=1e-6)
+    val = [r for r in last if "test_median_translation_error" in r][-1]
+    assert result.summary["median_translation_error"] == pytest.approx(val["test_median_translation_error"], abs=1e-6)
     assert not (tmp_path / "e" / "graph.png").exists()
     assert result.q.shape == (24, 4) and np.allclose(np.linalg.norm(result.q, axis=1), 1)
 

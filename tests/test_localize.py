@@ -107,3 +107,19 @@ def test_errors_name_the_argument(run_dir, tmp_path, capsys):
     bad.write_text("x")
     with pytest.raises(TransCampError, match="--images"):
         localize(run_dir, bad, tmp_path / "p.txt", progress=False)
+
+
+@pytest.mark.parametrize("decoder", ["opencv", "pyav"])
+def test_video_cut_short_says_frames_were_lost(tmp_path, decoder, capsys):
+    writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        writer.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    writer.release()
+    data = (tmp_path / "v.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: len(data) // 2])
+    paths = decode_video(tmp_path / "cut.avi", tmp_path / "out", backend=decoder)
+    err = capsys.readouterr().err
+    assert 0 < len(paths) < 12 and f"decoded {len(paths)} of the 12 frames" in err
+    decode_video(tmp_path / "v.avi", tmp_path / "full", backend=decoder)
+    assert "cut short" not in capsys.readouterr().err

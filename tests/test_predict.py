@@ -85,8 +85,8 @@ def test_load_run_round_trip(synth_scene, tmp_path):
     from transcamp.metrics import pose_errors
 
     te, re = pose_errors(q, t, np.stack([f.q for f in p.test]), np.stack([f.t for f in p.test]))
-    assert np.median(te) == pytest.approx(result.metrics["val_median_translation_error"])
-    assert np.median(re) == pytest.approx(result.metrics["val_median_rotation_error_deg"])
+    assert np.median(te) == pytest.approx(result.metrics["test_median_translation_error"])
+    assert np.median(re) == pytest.approx(result.metrics["test_median_rotation_error_deg"])
     with pytest.raises(TransCampError, match="checkpoint.pt is missing"):
         (tmp_path / "run" / "checkpoint.pt").unlink()
         load_run(tmp_path / "run")

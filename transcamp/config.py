@@ -35,6 +35,8 @@ DEFAULTS: dict[str, Any] = {
         "root": None,
         "scene": None,
         "split_every": None,
+        "holdout_every": None,
+        "test_sequences": None,
     },
     "cache": {"dir": None},
     "backbone": {
@@ -105,19 +107,21 @@ DEFAULTS: dict[str, Any] = {
         "map_neighbours": 6,        # training views each training view is matched with for the map (by pose)
         "map_view_angle": 60.0,     # max angle [deg] between optical axes of map pairs and query views
         "map_max_error": 4.0,       # max reprojection error [px] of a map observation
-        "min_parallax_deg": 1.5,    # min triangulation angle of a map point
+        "min_parallax_deg": 1.0,    # min triangulation angle of a map point
         "min_track": 2,             # min observations of a map point
-        "views": 5,                 # training views matched with each query (nearest to its prior pose)
+        "views": 4,                 # training views matched with each query (nearest to its prior pose)
         "view_angle": 60.0,         # max angle [deg] between the prior's optical axis and a view's
+        "verify": False,            # epipolar check of each query-view match before PnP (LO-RANSAC verifies anyway)
         "threshold": 4.0,           # LO-RANSAC reprojection threshold [px]
         "min_inliers": 30,          # accept a pose with at least this many 2D-3D inliers ...
         "min_inlier_ratio": 0.2,    # ... and this share of the 2D-3D matches
         "max_shift": None,          # ... and its centre at most this far from the prior (world units) ...
         "max_shift_extent": 0.25,   # ... default: this share of the training cameras' extent (diagonal)
-        "max_rotation_deg": 30.0,   # ... and its rotation at most this far from the prior
+        "max_rotation_deg": 45.0,   # ... and its rotation at most this far from the prior
         "window": True,             # joint refinement of each prediction window
+        "window_adjust": "rescued", # frames the window adjustment moves: rescued, all or none
         "window_min_inliers": 15,   # 2D-3D inliers (own + via neighbours) to rescue a frame in its window
-        "window_iterations": 10,    # Gauss-Newton iterations of the window adjustment
+        "window_iterations": 5,     # Levenberg-Marquardt iterations of the window adjustment
         "window_max_change": 3.0,   # max change [px, median reprojection] the window adjustment may cost a frame
         "ransac_iterations": 10000,
         "seed": 0,
@@ -195,7 +199,7 @@ def _merge_data(value: Any, where: str) -> dict | list[dict]:
     for i, item in enumerate(items):
         label = f"{where}: data" + (f"[{i}]" if isinstance(value, list) else "")
         if not isinstance(item, dict):
-            raise TransCampError(f"{label} must be a mapping (format, root, scene, split_every)")
+            raise TransCampError(f"{label} must be a mapping (format, root, scene, split_every, holdout_every)")
         out.append(_merge(DEFAULTS["data"], item, label))
     return out if isinstance(value, list) else out[0]
 
@@ -277,6 +281,10 @@ def apply_override(cfg: dict, text: str) -> dict:
                 known = ", ".join(sorted(str(k) for k in node))
                 raise TransCampError(f"--set {text}: unknown config key {path!r} (known here: {known})")
         if last:
+            if isinstance(node.get(key) if isinstance(node, dict) else None, dict) and not isinstance(value, dict) \
+                    and not (parts[0] == "data" and depth == 0):
+                raise TransCampError(f"--set {text}: {path!r} is a section; set one of its keys "
+                                     f"({path}.KEY=VALUE)")
             node[key] = value
         else:
             if not isinstance(node[key], (dict, list)):
@@ -301,21 +309,29 @@ def load_config(spec: str | Path | dict | None = None, overrides: list[str] = ()
     cfg = _merge(cfg, {k: v for k, v in user.items() if k != "data"}, where)
     if data is not None:
         cfg["data"] = _merge_data(data, where)
+    origins = {}
     for text in overrides:
         cfg = apply_override(cfg, text)
+        origins[text.split("=", 1)[0].strip()] = f"--set {text}"
     if isinstance(cfg["data"], list):
         cfg["data"] = _merge_data(cfg["data"], where)
     cfg = _numbers(cfg)
-    validate_config(cfg, where)
+    validate_config(cfg, where, origins)
     return cfg
 
 
-def validate_config(cfg: dict, where: str = "config") -> None:
-    """Types and ranges of the keys that training relies on."""
+def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | None = None) -> None:
+    """Types and ranges of the keys that training relies on.
+
+    ``origins`` maps a dotted key to the ``--set`` that gave its value, so that an error names the
+    override rather than the file.
+    """
+    origins = origins or {}
 
     def need(cond: bool, key: str, msg: str) -> None:
         if not cond:
-            raise TransCampError(f"{where}: {key}: {msg}")
+            source = origins.get(key.replace("data[0]", "data"), origins.get(key, where))
+            raise TransCampError(f"{source}: {key}: {msg}")
 
     def number(key: str, value, positive: bool = False, integer: bool = False) -> None:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -326,6 +342,10 @@ def validate_config(cfg: dict, where: str = "config") -> None:
 
     for i, d in enumerate(cfg["data"] if isinstance(cfg["data"], list) else [cfg["data"]]):
         need(isinstance(d.get("format"), str), f"data[{i}].format", "a dataset format is required")
+        for key in ("split_every", "holdout_every"):
+            if d.get(key) is not None:
+                need(isinstance(d[key], int) and not isinstance(d[key], bool) and d[key] >= 2, f"data[{i}].{key}",
+                     f"expected an integer >= 2, got {d[key]!r}")
         need(d.get("root") is not None, f"data[{i}].root",
              "the dataset root is required (set it in the config or with --set data.root=PATH)")
     variant = cfg["model"].get("variant")
@@ -374,5 +394,8 @@ def validate_config(cfg: dict, where: str = "config") -> None:
     need(0 <= ref["min_inlier_ratio"] <= 1, "refine.min_inlier_ratio", "must be in [0, 1]")
     if ref["max_shift"] is not None:
         number("refine.max_shift", ref["max_shift"], positive=True)
-    need(isinstance(ref["window"], bool), "refine.window", f"expected true or false, got {ref['window']!r}")
+    for key in ("window", "verify"):
+        need(isinstance(ref[key], bool), f"refine.{key}", f"expected true or false, got {ref[key]!r}")
+    need(ref["window_adjust"] in ("rescued", "all", "none"), "refine.window_adjust",
+         f"expected rescued, all or none, got {ref['window_adjust']!r}")
 

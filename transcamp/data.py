@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import torch
 
 from transcamp.config import data_sections, fine_tunes
-from transcamp.datasets import load_dataset
+from transcamp.datasets import load_section
 from transcamp.embeddings import compute_embeddings
 from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
@@ -66,6 +66,7 @@ class Part:
     neighbours: Any = None      # neighbour windows of the training frames (unordered sets)
     copies: int = 1             # versions of each training frame: plain + augmented copies
     images: Any = None          # FrameImages when the backbone trains (fine-tuning)
+    validation: bool = False    # ``test`` holds out training frames (data.holdout_every), not the test split
 
 
 
@@ -76,7 +77,7 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
     images = image_source(cfg)
     copies = int(bb["augment_copies"])
     for d in data_sections(cfg):
-        ds = load_dataset(d["format"], d["root"], scene=d["scene"], split_every=d["split_every"])
+        ds = load_section(d)
         train = ds.split("train")
         try:
             test = ds.split("test")
@@ -92,5 +93,5 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
             if test:
                 prepare_graph_cache(test, cache_root, cfg["graph"], progress)
         parts.append(Part(dataset_label(d), ds.units, train, test, normalizer, train_feats, test_feats, graph,
-                          copies=1 + copies, images=images))
+                          copies=1 + copies, images=images, validation=ds.validation))
     return parts

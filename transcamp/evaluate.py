@@ -11,6 +11,11 @@ Writes into ``--out`` (default ``RUN/eval-SPLIT``):
 * ``graph.png`` – one window's view graph before (``m_ij``) and after (final attention), for
   variants with graph-transformer layers (``--no-graph-plot`` skips it).
 
+With ``--refine`` (docs/refine.md) ``predictions.txt`` holds the refined poses and everything above
+scores them; ``predictions_raw.txt`` keeps the network's poses, ``refine.csv`` is the per-frame
+refine report (path taken, inliers, shift from the prior, time), ``metrics.json`` gains ``refine``
+(the report's summary and the raw poses' scores) and ``per_frame.csv`` the raw errors and paths.
+
 An edge *survives* when its final attention, in either direction, is at least half of the share
 a uniform attention would give it: ``a_ij * |N(i)| >= 0.5`` with ``N(i)`` the neighbours of ``i``
 including itself.
@@ -24,19 +29,23 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from transcamp.config import data_sections
-from transcamp.datasets import load_dataset
+from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.hardware import resolve_device
+from transcamp.io import check_output_dir
 from transcamp.metrics import DEFAULT_THRESHOLDS, DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
 from transcamp.plots import plot_cdf, plot_trajectory
 from transcamp.posefile import read_poses, write_poses
 from transcamp.preprocess import PoseNormalizer
+from transcamp.refine import format_report
+from transcamp.refine.runs import check_refine, refine_run_predictions
 from transcamp.runs import load_run
 from transcamp.score import format_summary
 
@@ -59,6 +68,9 @@ class EvalResult:
     units: str
     t_gt: np.ndarray
     files: dict[str, Path] = field(default_factory=dict)
+    refine: Any = None              # RefineReport with --refine (q, t are then the refined poses)
+    q_raw: np.ndarray | None = None  # the network's poses (== q, t without --refine)
+    t_raw: np.ndarray | None = None
 
 
 def load_run_dataset(run, data_index: int = 0):
@@ -68,7 +80,7 @@ def load_run_dataset(run, data_index: int = 0):
     if not 0 <= data_index < len(sections):
         raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s) (0..{len(sections) - 1})")
     d = sections[data_index]
-    ds = load_dataset(d["format"], d["root"], scene=d["scene"], split_every=d["split_every"])
+    ds = load_section(d)
     return ds, run.normalizers[data_index] if data_index < len(run.normalizers) else PoseNormalizer.fit(
         ds.split("train"))
 
@@ -173,23 +185,35 @@ def _pick_window(extras: dict, requested: int | None) -> int | None:
 def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path | None = None, device: str = "auto",
                  cache_dir: str | Path | None = None, thresholds=None, graph_plot: bool = True,
                  graph_window: int | None = None, data_index: int = 0, progress: bool = True,
-                 label: str | None = None, skip: int | None = None) -> EvalResult:
+                 label: str | None = None, skip: int | None = None, refine: bool | dict = False) -> EvalResult:
     """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
 
     ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
     Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
+    ``refine``: refine the predictions against the map of the training views (a dict: ``refine``
+    settings overriding the run's).
     """
 
     if skip is not None and int(skip) < 1:
         raise TransCampError(f"--skip must be >= 1, got {skip}")
+    if out_dir is not None:
+        check_output_dir(out_dir, "--out")
     device = resolve_device(device)
     run_dir = Path(run_dir)
     run = load_run(run_dir, device)
     skip = run.skip if skip is None else int(skip)
     ds, normalizer = load_run_dataset(run, data_index)
     frames = ds.split(split)
+    overrides = refine if isinstance(refine, dict) else None
+    if refine:
+        check_refine(frames, ds.split("train"), overrides, run)
     q, t, extras = run.predict(frames, device, cache_dir, progress, normalizer, skip=skip)
+    q_raw, t_raw, report = q, t, None
+    if refine:
+        q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], cache_dir=cache_dir,
+                                              data_index=data_index, overrides=overrides, progress=progress,
+                                              train_frames=ds.split("train"))
     out = Path(out_dir) if out_dir is not None else run_dir / f"eval-{split}"
     out.mkdir(parents=True, exist_ok=True)
     names = [f.name for f in frames]
@@ -204,6 +228,13 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
                           comment=f"ground truth of split {split} of {ds.format} {ds.root}")
     summary, rows = score_tables(read_poses(pred_path), read_poses(gt_path),
                                  thresholds or DEFAULT_THRESHOLDS, units=units)
+    raw_rows = rows
+    if report is not None:
+        raw_path = write_poses(out / "predictions_raw.txt", names, q_raw, t_raw, comment=header + " (before --refine)")
+        raw_summary, raw_rows = score_tables(read_poses(raw_path), read_poses(gt_path),
+                                             thresholds or DEFAULT_THRESHOLDS, units=units)
+        summary["refine"] = {**report.summary(), "raw": raw_summary, "report": str(report.write_csv(
+            out / "refine.csv"))}
     has_graph = _has_graph_layers(run.model)
     summary.update(pred=str(pred_path), gt=str(gt_path), run=str(run_dir), variant=run.variant, step=run.step,
                    split=split, skip=skip, graph=graph_statistics(extras, has_graph))
@@ -211,17 +242,26 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     te = np.array([r["translation_error"] for r in rows])
     re_deg = np.array([r["rotation_error_deg"] for r in rows])
     no_edge = np.asarray(extras["no_edge"], bool)
+    te_raw = np.array([r["translation_error"] for r in raw_rows])
+    re_raw = np.array([r["rotation_error_deg"] for r in raw_rows])
     with open(out / "per_frame.csv", "w", newline="", encoding="utf-8") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"])
-        for f, a, b, ne in zip(frames, te, re_deg, no_edge):
-            writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)])
+        extra = ["raw_translation_error", "raw_rotation_error_deg", "refine_path"] if report is not None else []
+        writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"] + extra)
+        for k, (f, a, b, ne) in enumerate(zip(frames, te, re_deg, no_edge)):
+            more = [repr(float(te_raw[k])), repr(float(re_raw[k])), report.results[k].path] if report else []
+            writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)] + more)
     label = label or run.variant
     files = {"predictions": pred_path, "ground_truth": gt_path, "metrics": out / "metrics.json",
              "per_frame": out / "per_frame.csv"}
-    files["cdf"] = plot_cdf(out / "cdf.png", {label: (te, re_deg)}, units=units,
+    curves, tracks = {label: (te, re_deg)}, {label: t}
+    if report is not None:
+        files.update(predictions_raw=out / "predictions_raw.txt", refine=out / "refine.csv")
+        curves, tracks = {label: (te_raw, re_raw), f"{label}+refine": (te, re_deg)}, {label: t_raw,
+                                                                                       f"{label}+refine": t}
+    files["cdf"] = plot_cdf(out / "cdf.png", curves, units=units,
                             title=f"{label} on {split} ({len(frames)} frames)")
-    files["trajectory"] = plot_trajectory(out / "trajectory.png", t_gt, {label: t}, units=units,
+    files["trajectory"] = plot_trajectory(out / "trajectory.png", t_gt, tracks, units=units,
                                           title=f"{label}: {split} trajectory (top-down)")
     if graph_plot and has_graph:
         k = _pick_window(extras, graph_window)
@@ -230,7 +270,8 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
             graph = run.graph_cache(frames, run.cache_dir(cache_dir), progress=False).graph([names[i] for i in w])
             files["graph"] = plot_graph(out / "graph.png", extras["attention"][k], extras["edges"][k], graph.scores,
                                         title=f"{label}: window {k} ({names[w[0]]} ... {names[w[-1]]})")
-    return EvalResult(out, summary, names, q, t, te, re_deg, no_edge, run.variant, units, t_gt, files)
+    return EvalResult(out, summary, names, q, t, te, re_deg, no_edge, run.variant, units, t_gt, files, report,
+                      q_raw, t_raw)
 
 
 def format_table(result: EvalResult) -> str:
@@ -243,6 +284,11 @@ def format_table(result: EvalResult) -> str:
     if g["edges_surviving"] is not None:
         lines.append(f"edges surviving the graph transformer: {g['edges_surviving']} of {g['edges_in']} "
                      f"({g['survival_rule']})")
+    if "refine" in result.summary:
+        raw = result.summary["refine"]["raw"]
+        lines.append(f"{format_report(result.summary['refine'])}; before refinement: median "
+                     f"{raw['median_translation_error']:.4g} {result.units} / "
+                     f"{raw['median_rotation_error_deg']:.3g} deg")
     return "\n".join(lines)
 
 
@@ -263,6 +309,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-window", type=int, default=None, metavar="K",
                         help="window drawn in graph.png (default: the one with the most edges)")
     parser.add_argument("--no-graph-plot", action="store_true", help="do not write graph.png")
+    parser.add_argument("--refine", action="store_true",
+                        help="refine the poses geometrically against a map of the training views (needs intrinsics; "
+                             "see docs/refine.md): predictions.txt refined, predictions_raw.txt raw, refine.csv")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -270,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate_run(args.run, args.split, args.out, args.device, args.cache,
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
-                          skip=args.skip)
+                          skip=args.skip, refine=args.refine)
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

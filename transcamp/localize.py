@@ -17,6 +17,10 @@ Output: a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, the trainin
 with a ``#`` header naming the run, the input and the mode. A frame whose window gave it no
 verified match still gets a pose (the network regresses it from its image alone) and is flagged
 by a line ``# no-edges: NAME`` after the header, one per such frame (``grep '^# no-edges:'``).
+
+``--refine`` (needs ``--intrinsics``; docs/refine.md) refines the poses against a map of the run's
+training views: the poses file holds the refined poses, ``OUT_raw.txt`` (same folder and suffix)
+the network's, and ``OUT_refine.csv`` the per-frame refine report.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -37,8 +41,11 @@ from transcamp.errors import TransCampError
 from transcamp.graph.cache import canonical
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.hardware import resolve_device
+from transcamp.io import check_output_file
 from transcamp.posefile import write_poses
 from transcamp.predict import inference_windows, predict_frames
+from transcamp.refine import format_report
+from transcamp.refine.runs import check_refine, refine_run_predictions, training_frames
 from transcamp.runs import load_run
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
@@ -58,6 +65,9 @@ class LocalizeResult:
     variant: str
     mode: str
     window: int
+    refine: Any = None              # RefineReport with --refine (q, t are then the refined poses)
+    q_raw: np.ndarray | None = None
+    t_raw: np.ndarray | None = None
 
 
 def is_video(path: Path) -> bool:
@@ -105,10 +115,21 @@ def _decode_opencv(path: Path, every: int):
         cap.release()
 
 
+def stated_frame_count(path: Path) -> int | None:
+    """How many frames the container says the video has (None when it does not say)."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    return n if n > 0 else None
+
+
 def decode_video(path: Path, out_dir: Path, every: int = 1, backend: str = "auto") -> list[Path]:
     """Decode every ``every``-th frame of a video to ``out_dir/STEM/frame-NNNNNN.png``.
 
-    ``backend``: ``pyav``, ``opencv`` or ``auto`` (PyAV when installed, else OpenCV).
+    ``backend``: ``pyav``, ``opencv`` or ``auto`` (PyAV when installed, else OpenCV). A video that
+    decodes to fewer frames than its container lists (a file cut short) gets a warning on stderr.
     """
 
     if backend not in ("auto", "pyav", "opencv"):
@@ -137,6 +158,12 @@ def decode_video(path: Path, out_dir: Path, every: int = 1, backend: str = "auto
                              f"{type(exc).__name__}: {exc}") from exc
     if not written:
         raise TransCampError(f"--images {path}: no frames decoded")
+    stated = stated_frame_count(path)
+    decoded = int(written[-1].stem.split("-")[-1]) + 1  # at least; up to every - 1 more were skipped
+    if stated is not None and decoded + every - 1 < stated:
+        print(f"transcamp localize: warning: --images {path}: decoded {decoded} of the {stated} frames the "
+              "container lists (the file may be cut short); poses are written for the decoded frames only",
+              file=sys.stderr)
     return written
 
 
@@ -173,8 +200,13 @@ def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tup
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
-             pattern: str = "*", progress: bool = True) -> LocalizeResult:
-    """Predict the poses of a folder of images or a video and write the poses file ``out``."""
+             pattern: str = "*", progress: bool = True, refine: bool | dict = False) -> LocalizeResult:
+    """Predict the poses of a folder of images or a video and write the poses file ``out``.
+
+    ``refine``: refine them against the map of the run's training views (a dict: ``refine``
+    settings overriding the run's); needs ``intrinsics``.
+    """
+    check_output_file(out, "--out")
 
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
@@ -195,6 +227,14 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     if not run.uses_graph:
         window = 1
     K = read_intrinsics(Path(intrinsics) if intrinsics is not None else None)
+    overrides = refine if isinstance(refine, dict) else None
+    train = None
+    if refine:
+        if K is None:
+            raise TransCampError("--refine needs --intrinsics (the 3x3 camera matrix of the images as stored)")
+        train = training_frames(run)
+        check_refine([], train, overrides, run)
+    report = None
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-") as tmp:
         work = Path(tmp)
         if video:
@@ -211,6 +251,12 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
                                         pairs=window_pairs(frames, windows))
         q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
                                       progress=progress, images=run.image_source())
+        q_raw, t_raw = q, t
+        if refine:
+            queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
+                                                                          progress, pairs=[])
+            q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
+                                                  overrides=overrides, progress=progress, train_frames=train)
     names = [f.name for f in frames]
     no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)
     mode = "sequential" if sequential else "unordered"
@@ -221,8 +267,15 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
               f"(listed as '# {NO_EDGES_PREFIX} NAME')" if graph is not None else
               f"variant {run.variant}: no view graph (every image regressed alone)"]
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
+    if report is not None:
+        out = Path(out)
+        raw = write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
+                          comment="\n".join(header + ["poses before --refine"]))
+        csv_path = report.write_csv(out.with_name(f"{out.stem}_refine.csv"))
+        header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
+                   f"{csv_path.name}"]
     out = write_poses(out, names, q, t, comment="\n".join(header))
-    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window)
+    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw)
 
 
 def read_no_edges(path: str | Path) -> list[str]:
@@ -254,6 +307,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", type=Path, default=None,
                         help="3x3 camera matrix of the images as stored (text); enables essential-matrix checks")
     parser.add_argument("--decoder", default="auto", choices=("auto", "pyav", "opencv"), help="video decoder")
+    parser.add_argument("--refine", action="store_true",
+                        help="refine the poses geometrically against a map of the run's training views (needs "
+                             "--intrinsics; writes OUT_raw.txt and OUT_refine.csv too)")
     parser.add_argument("--cache", type=Path, default=None, help="keep features/matches here (default: temporary)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -261,7 +317,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
-                      args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet)
+                      args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
+                      refine=args.refine)
+    if result.refine is not None:
+        print(f"transcamp localize: {format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())
     print(f"transcamp localize: {len(result.names)} poses ({result.mode} windows of {result.window}, "
           f"variant {result.variant}) written to {result.out}")

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from transcamp.bench import accuracy as A
+from transcamp.bench.captures import FIELD_LEVELS, REFERENCE_SPREAD_M, load_spec, packaged_names
 from transcamp.cli import main
 from transcamp.errors import TransCampError
 
@@ -28,7 +29,7 @@ TINY = [
     "train.log_every=1",
     "--no-progress",
 ]
-VARIANTS = ["transcamp", "posenet", "retrieval"]
+VARIANTS = ["transcamp", "posenet", "retrieval", "retrieval+refine"]
 
 
 @pytest.fixture(scope="module")
@@ -92,16 +93,22 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     md = (out / "results.md").read_text()
     assert all(f"| {v} |" in md for v in VARIANTS) and "--steps 2" in md
     assert (out / f"{cap}_cdf.png").stat().st_size > 1000
-    stamp = {
-        v: (out / cap / (v if v == "retrieval" else f"{v}-seed0") / "bench.json").stat().st_mtime_ns
-        for v in VARIANTS
-    }
+    refine = entry["variants"]["retrieval+refine"]
+    assert 0 <= refine["refined_share"] <= 1 and sum(refine["refine_paths"].values()) == entry["test_frames"]
+    assert "| retrieval+refine |" in md and "refined" in md
+
+    def marker(v: str) -> Path:
+        base = v.removesuffix("+refine")
+        folder = out / cap / (base if base == "retrieval" else f"{base}-seed0")
+        return folder / ("bench-refine.json" if v.endswith("+refine") else "bench.json")
+
+    stamp = {v: marker(v).stat().st_mtime_ns for v in VARIANTS}
     capsys.readouterr()
 
     assert bench(data, cap, out) == 0
     assert capsys.readouterr().out.count("reused:") == len(VARIANTS)
     for v, ns in stamp.items():
-        assert (out / cap / (v if v == "retrieval" else f"{v}-seed0") / "bench.json").stat().st_mtime_ns == ns
+        assert marker(v).stat().st_mtime_ns == ns
     assert json.loads((out / "results.json").read_text())["captures"][cap]["variants"] == entry["variants"]
 
     assert bench(data, cap, out, "--set", "train.batch=3") == 2
@@ -110,30 +117,63 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
 
 def test_bad_arguments_are_clear_errors():
     with pytest.raises(TransCampError, match="unknown nope"):
-        A._names("fox,nope", tuple(A.CAPTURES), "--captures")
+        A._names("fox,nope", packaged_names(), "--captures")
     with pytest.raises(TransCampError, match="--seed"):
         A._seeds("a,b")
     with pytest.raises(TransCampError, match="unknown capture"):
-        A._capture_sets(["mars:train.steps=3"], "fox")
-    assert A._capture_sets(["fox:train.steps=3", "kitti_seq1:train.steps=4", "train.lr=1"], "fox") == [
-        "train.steps=3",
-        "train.lr=1",
-    ]
+        A._capture_sets(["mars:train.steps=3"], "fox", ["fox"])
+    assert A._capture_sets(["fox:train.steps=3", "kitti_seq1:train.steps=4", "train.lr=1"], "fox",
+                           ["fox", "kitti_seq1"]) == ["train.steps=3", "train.lr=1"]
 
 
-def test_validation_split_leaves_the_test_frames_out(shared_data, tmp_path):
+def test_packaged_specs_read_and_follow_the_shared_protocols():
+    assert {"fox", "kitti_seq1", "roof", "bird", "synth"} <= set(packaged_names())
+    every = {"fox": 4, "kitti_seq1": 5, "roof": 8, "bird": 8}
+    for name, k in every.items():
+        spec = load_spec(name)
+        assert spec.name == name and spec.split == k and spec.validation_every == k
+    assert load_spec("synth").split == "official"
+
+
+@pytest.mark.parametrize("text, key", [
+    ("name: x\nformat: nerf\nroot: r\nsplit: {every: 1}\nconfig: fox\nrecall: {translation: 1, rotation_deg: 1}",
+     "split"),
+    ("name: x\nformat: nerf\nroot: r\nsplit: official\nconfig: fox\nrecall: {translation: a, rotation_deg: 1}",
+     "recall"),
+    ("name: x\nformat: nerf\nroot: r\nsplit: official\nconfig: fox\nrecal: {}", "unknown key 'recal'"),
+    ("name: x\nformat: nerf\nsplit: official\nconfig: fox\nrecall: {translation: 1, rotation_deg: 1}", "root"),
+    ("name: x\nformat: nerf\nroot: r\nsplit: official\nconfig: fox\nrecall: {translation: 1, rotation_deg: 1}"
+     "\nunits_per_metre: -2", "units_per_metre"),
+    ("- a\n- b", "mapping"),
+])
+def test_a_wrong_spec_names_the_key(tmp_path, text, key):
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    with pytest.raises(TransCampError, match=key):
+        load_spec(path)
+
+
+def test_field_levels_are_scaled_for_scene_units():
+    spec = load_spec("fox")
+    metres, scale, _ = spec.metric_levels("m", 5.0)
+    assert scale == 1.0 and [(t.translation, t.rotation_deg) for t in metres] == list(FIELD_LEVELS)
+    su, scale, note = spec.metric_levels("scene units", 2 * REFERENCE_SPREAD_M)
+    assert scale == pytest.approx(2.0) and su[1].translation == pytest.approx(0.10) and "1 m taken as 2 su" in note
+
+
+def test_holdout_leaves_the_test_frames_out(shared_data):
+    """``data.holdout_every`` (bench --validation): every k-th training frame is validation, test unused."""
     from transcamp.datasets import load_dataset
 
-    for cap, fmt, k in (("fox", "nerf", 4), ("kitti_seq1", "kitti", 5)):
-        full = load_dataset(fmt, shared_data / cap, split_every=k)
-        root = A.derive_validation(cap, shared_data / cap, tmp_path / cap, k)
-        val = load_dataset(fmt, root, split_every=k)
+    for name in ("fox", "kitti_seq1", "roof", "bird"):
+        spec = load_spec(name)
+        full = load_dataset(spec.format, shared_data / spec.root, split_every=spec.split)
+        val = load_dataset(spec.format, shared_data / spec.root, split_every=spec.split,
+                           holdout_every=spec.validation_every)
         train = {f.name: f for f in full.split("train")}
-        assert sorted(f.name for f in val.frames) == sorted(train)
+        assert val.validation and sorted(f.name for f in val.frames) == sorted(train)
         assert not {f.name for f in val.frames} & {f.name for f in full.split("test")}
         for f in val.frames:
-            assert (
-                abs(f.t - train[f.name].t).max() < 1e-9
-                and Path(f.image).resolve() == Path(train[f.name].image).resolve()
-            )
-        assert 0 < len(val.split("test")) < len(val.split("train"))
+            assert abs(f.t - train[f.name].t).max() < 1e-9 and f.image == train[f.name].image
+        held = val.split("test")
+        assert len(held) == len(train) // spec.validation_every

@@ -185,7 +185,7 @@ def test_cli_train_and_errors(scene, tmp_path, capsys):
     assert main(["train", "--config", "synth", "--out", str(out), "--variant", "posenet", "--no-progress",
                  *sets]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["step"] == 2 and "val_median_translation_error" in summary
+    assert summary["step"] == 2 and "test_median_translation_error" in summary
     assert yaml.safe_load((out / "config.yaml").read_text())["model"]["variant"] == "posenet"
     assert main(["train", "--config", "synth", "--out", str(tmp_path / "x"), "--set", "train.nope=1"]) == 2
     assert "train.nope" in capsys.readouterr().err
@@ -200,7 +200,7 @@ def test_retrieval_variant_stores_training_set(scene, tmp_path):
     ckpt = torch.load(tmp_path / "ret" / "checkpoint.pt", weights_only=False)
     assert ckpt["variant"] == "retrieval" and ckpt["step"] == 0
     assert ckpt["retrieval"]["descriptors"].shape[0] == ckpt["retrieval"]["q"].shape[0]
-    assert np.isfinite(result.metrics["val_median_translation_error"])
+    assert np.isfinite(result.metrics["test_median_translation_error"])
 
 
 @pytest.mark.slow
@@ -220,8 +220,8 @@ def test_training_reduces_heldout_error(scene, tmp_path):
     part = parts[0]
     q, t, _ = predict_frames(untrained, part.test, part.graph, part.test_feats, part.normalizer, 4)
     te0, re0 = pose_errors(q, t, np.stack([f.q for f in part.test]), np.stack([f.t for f in part.test]))
-    te1 = result.metrics["val_median_translation_error"]
-    re1 = result.metrics["val_median_rotation_error_deg"]
+    te1 = result.metrics["test_median_translation_error"]
+    re1 = result.metrics["test_median_rotation_error_deg"]
     print(f"untrained {np.median(te0):.3f} / {np.median(re0):.1f} deg -> trained {te1:.3f} / {re1:.1f} deg")
     assert re1 < 0.5 * np.median(re0)
     assert te1 < np.median(te0)

@@ -1,9 +1,11 @@
 """`transcamp bench accuracy`: every variant trained and evaluated on the real captures.
 
-For each capture (``fox``, ``kitti_seq1``; ``synth`` for a scene rendered by ``transcamp synth``)
-with its benchmark protocol, the graph cache and the frozen-backbone embeddings are prepared once
-(``train.load_parts``), then every variant and seed is trained with the same config and budget
-(``train.train``) and scored on the test frames by ``evaluate.evaluate_run`` (``transcamp eval``;
+Each capture is a YAML spec (``bench.captures``: format, root, split rule, base config and
+overrides, recall levels, validation rule); the packaged ones (``fox``, ``kitti_seq1``, ``roof``,
+``bird``, ``synth``) are named with ``--captures``, any other spec file is given with
+``--capture PATH``. For each capture the graph cache and the frozen-backbone embeddings are
+prepared once (``data.load_parts``), then every variant and seed is trained with the same config
+and budget (``training.loop.train``) and scored on the test frames by ``evaluate.evaluate_run`` (``transcamp eval``;
 with ``--test-skip S`` its ``--skip S``: test windows take every S-th test frame, whatever
 ``graph.skip`` training used). Writes ``OUT/results.json``, ``OUT/results.md``
 (one table per capture; with several seeds each figure is the mean over seeds, ± their standard
@@ -13,7 +15,8 @@ lives in ``OUT/<capture>/<variant>-seed<S>`` (``retrieval``: one run, it has no 
 Resumable: a run whose ``bench.json`` exists is reused when its config matches, an unfinished
 run resumes from its checkpoint; ``--force`` retrains. ``--validation`` benchmarks on the
 training frames only (every k-th training frame held out, the same k as the protocol), for
-choosing settings without looking at the test frames.
+choosing settings without looking at the test frames: the spec's validation rule becomes
+``data.holdout_every`` (the test frames are left out), which works for every reader.
 """
 
 from __future__ import annotations
@@ -21,56 +24,33 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shlex
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from transcamp.bench.captures import CaptureSpec, load_spec, packaged_names, training_spread
 from transcamp.cliargs import default_shared_data
 from transcamp.config import VARIANTS, load_config, needs_graph
 from transcamp.data import load_parts
-from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
 from transcamp.hardware import machine_report, resolve_device
 from transcamp.io import write_atomic_json
-from transcamp.metrics import DEFAULT_THRESHOLDS, Threshold, json_safe
+from transcamp.metrics import DEFAULT_THRESHOLDS, json_safe
 from transcamp.plots import plot_cdf
 from transcamp.training.loop import train
 
-
-@dataclass(frozen=True)
-class Capture:
-    """A benchmark capture: folder under ``--data``, packaged config and the recall level shown."""
-
-    folder: str
-    config: str
-    recall: Threshold
-    recall_note: str
-
-
-CAPTURES = {
-    "fox": Capture(
-        "fox",
-        "fox",
-        Threshold(0.25, 5.0),
-        "0.25 scene units and 5 deg: about one frame of the hand-held video (median 0.29 su apart)",
-    ),
-    "kitti_seq1": Capture(
-        "kitti_seq1",
-        "kitti",
-        Threshold(1.0, 2.0),
-        "1 m and 2 deg: closer than the neighbouring frame (1.2 m apart)",
-    ),
-    "synth": Capture("synth", "synth", Threshold(0.25, 5.0), "0.25 m and 5 deg"),
-}
 DEFAULT_CAPTURES = "fox,kitti_seq1"
+REFINE_SUFFIX = "+refine"  # VARIANT+refine: the same run, evaluated with `transcamp eval --refine`
+BENCH_VARIANTS = VARIANTS + tuple(v + REFINE_SUFFIX for v in VARIANTS)
+FAILURE_RULE = ("a frame a method does not localize counts as an infinite error (as hloc counts it); every "
+                "variant here gives every frame a pose")
 IGNORED_KEYS = (("train", "device"), ("cache", "dir"))
+IGNORED_SECTIONS = ("refine",)  # settings that do not change what training computes
 STATS = (
     "median_translation_error",
     "median_rotation_error_deg",
@@ -101,71 +81,19 @@ def _seeds(text: str) -> list[int]:
     return list(dict.fromkeys(seeds))
 
 
-def _capture_sets(sets: list[str], capture: str) -> list[str]:
+def _capture_sets(sets: list[str], capture: str, names: list[str]) -> list[str]:
     """``--set KEY=V`` for every capture and ``--set CAPTURE:KEY=V`` for one."""
     out = []
     for text in sets:
         head, _, rest = text.partition("=")
         if ":" in head:
             name, key = head.split(":", 1)
-            if name not in CAPTURES:
-                raise TransCampError(f"--set {text}: unknown capture {name!r} (one of {', '.join(CAPTURES)})")
+            if name not in names:
+                raise TransCampError(f"--set {text}: unknown capture {name!r} (one of {', '.join(names)})")
             if name == capture:
                 out.append(f"{key}={rest}")
         else:
             out.append(text)
-    return out
-
-
-# --------------------------------------------------------------------------- validation data
-
-
-def _link(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.is_symlink() or dst.exists():
-        dst.unlink()
-    os.symlink(src.resolve(), dst)
-
-
-def derive_validation(capture: str, root: Path, out: Path, split_every: int) -> Path:
-    """A copy of ``root`` holding its training frames only (images linked), for validation.
-
-    Applying the capture's every-k-th protocol to it holds out every k-th training frame; the
-    test frames are left out entirely. Frame names stay those of the original capture, so the
-    caches of the capture are reused.
-    """
-
-    fmt = {"fox": "nerf", "kitti_seq1": "kitti"}.get(capture)
-    if fmt is None:
-        raise TransCampError(f"--validation: supported for fox and kitti_seq1, not {capture}")
-    ds = load_dataset(fmt, root, split_every=split_every)
-    train = {f.name for f in ds.split("train")}
-    out.mkdir(parents=True, exist_ok=True)
-    if fmt == "nerf":
-        meta = json.loads((root / "transforms.json").read_text())
-        keep = [e for e in meta["frames"] if str(e["file_path"]).replace("\\", "/") in train]
-        if len(keep) != len(train):
-            raise TransCampError(
-                f"--validation: {root / 'transforms.json'}: {len(keep)} of {len(train)} training "
-                "frames found by file_path (file paths without extension are not supported)"
-            )
-        for entry in keep:
-            rel = str(entry["file_path"]).replace("\\", "/")
-            _link(root / rel, out / rel)
-        (out / "transforms.json").write_text(json.dumps({**meta, "frames": keep}, indent=1))
-    else:
-        lines = [ln for ln in (root / "poses.txt").read_text().splitlines() if ln.strip()]
-        frames = sorted(ds.split("train"), key=lambda f: f.index)
-        image_dir = Path(frames[0].name).parent.as_posix()
-        if (out / image_dir).exists():
-            shutil.rmtree(out / image_dir)
-        for f in frames:
-            _link(Path(f.image), out / f.name)
-        (out / "poses.txt").write_text("".join(lines[f.index] + "\n" for f in frames))
-        shutil.copyfile(root / "calib.txt", out / "calib.txt")
-        if (root / "times.txt").exists():
-            times = (root / "times.txt").read_text().split()
-            (out / "times.txt").write_text("".join(times[f.index] + "\n" for f in frames))
     return out
 
 
@@ -176,6 +104,8 @@ def _plain(cfg: dict) -> dict:
     cfg = json.loads(json.dumps(cfg, sort_keys=True, default=str))
     for section, key in IGNORED_KEYS:
         cfg.get(section, {}).pop(key, None)
+    for section in IGNORED_SECTIONS:
+        cfg.pop(section, None)
     return cfg
 
 
@@ -206,19 +136,24 @@ def bench_run(
     force: bool,
     progress: bool,
     test_skip: int | None = None,
+    refine: bool = False,
 ) -> tuple[dict, bool]:
     """Train (or resume) and evaluate one run; returns its record and whether it was reused.
 
     ``test_skip``: the skip of the test windows (``transcamp eval --skip``); None: the run's own.
+    ``refine``: evaluate with ``transcamp eval --refine`` (record ``bench-refine.json``, outputs in
+    ``eval-test-refine``); the trained run is the same as without.
     """
 
-    marker = run_dir / "bench.json"
-    if force and run_dir.exists():
+    marker = run_dir / ("bench-refine.json" if refine else "bench.json")
+    if force and run_dir.exists() and not refine:
         shutil.rmtree(run_dir)
     stored = json.loads(marker.read_text()) if marker.is_file() else None
+    if stored is None and refine and (run_dir / "bench.json").is_file():
+        stored = {**json.loads((run_dir / "bench.json").read_text()), "summary": {"recall": {}}}  # trained already
     if stored is not None:
         _check_same(stored["config"], cfg, run_dir)
-        if stored.get("test_skip") == test_skip:
+        if stored.get("test_skip") == test_skip and all(t.key in stored["summary"]["recall"] for t in thresholds):
             return stored, True
         train_seconds, step, resume = stored["train_seconds"], stored["step"], stored["resumed"]
     else:
@@ -229,7 +164,8 @@ def bench_run(
         step = train(cfg, run_dir, resume=resume, progress=progress).step
         train_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    ev = evaluate_run(run_dir, "test", out_dir=run_dir / "eval-test", device=device, thresholds=thresholds,
+    ev = evaluate_run(run_dir, "test", out_dir=run_dir / ("eval-test-refine" if refine else "eval-test"), device=device,
+                      thresholds=thresholds, refine=refine,
                       progress=progress, skip=test_skip)
     summary, names = ev.summary, ev.names
     te, re_deg = ev.translation_errors, ev.rotation_errors_deg
@@ -244,6 +180,7 @@ def bench_run(
         "eval_seconds": eval_seconds,
         "test_skip": test_skip,
         "summary": {k: summary.get(k) for k in (*STATS, "num_frames", "units", "graph")},
+        "refine": {k: v for k, v in summary["refine"].items() if k not in ("raw", "settings")} if refine else None,
         "names": names,
         "translation_errors": [float(x) for x in te],
         "rotation_errors_deg": [float(x) for x in re_deg],
@@ -252,8 +189,9 @@ def bench_run(
     return record, False
 
 
-def aggregate(records: list[dict], recall_key: str) -> dict:
-    """Statistics of one variant: the mean over seeds (and the spread when there are several)."""
+def aggregate(records: list[dict], recall_key: str, level_keys: list[str] = ()) -> dict:
+    """Statistics of one variant: the mean over seeds (and the spread when there are several);
+    ``level_keys`` are further recall levels (the field's), reported as means over seeds."""
     out: dict = {
         "seeds": [r["seed"] for r in records],
         "train_seconds": sum(r["train_seconds"] for r in records),
@@ -272,6 +210,11 @@ def aggregate(records: list[dict], recall_key: str) -> dict:
         if len(values) > 1:
             out[f"{key}_std"] = float(values.std(ddof=1))
     out["per_seed"] = per_seed
+    out["field_recall"] = {k: float(np.mean([r["summary"]["recall"][k] for r in records])) for k in level_keys}
+    if records[0].get("refine"):
+        out["refined_share"] = float(np.mean([r["refine"]["refined_share"] for r in records]))
+        out["refine_ms_per_frame"] = float(np.mean([r["refine"]["ms_per_frame"] for r in records]))
+        out["refine_paths"] = {p: sum(r["refine"]["paths"][p] for r in records) for p in records[0]["refine"]["paths"]}
     graph = records[0]["summary"].get("graph") or {}
     out["edges_in"], out["edges_surviving"] = graph.get("edges_in"), graph.get("edges_surviving")
     return out
@@ -291,11 +234,16 @@ def capture_table(cap: dict) -> str:
     """Markdown table of one capture's variants."""
     unit = "su" if cap["units"] == "scene units" else cap["units"]
     thr = cap["recall_threshold"]
+    levels = cap.get("field_levels", [])
+    level_heads = "".join(f" {lv['translation']:.3g} {unit}, {lv['rotation_deg']:g}° |" for lv in levels)
     head = (
         f"| variant | median t [{unit}] | median R [°] | mean t [{unit}] | mean R [°] | "
-        f"recall @ {thr['translation']:g} {unit}, {thr['rotation_deg']:g}° | train [s] |"
+        f"recall @ {thr['translation']:g} {unit}, {thr['rotation_deg']:g}° |{level_heads} train [s] |"
     )
-    lines = [head, "|---|---|---|---|---|---|---|"]
+    refined = any("refined_share" in v for v in cap["variants"].values())
+    if refined:
+        head += " refined | refine [ms/frame] |"
+    lines = [head, "|---" * (7 + len(levels) + 2 * refined) + "|"]
     rot = 3 if all(v["median_rotation_error_deg"] < 1 for v in cap["variants"].values()) else 2
     for name, v in cap["variants"].items():
         lines.append(
@@ -304,7 +252,10 @@ def capture_table(cap: dict) -> str:
             f"{_fmt(v['mean_translation_error'], 3, v.get('mean_translation_error_std'))} | "
             f"{_fmt(v['mean_rotation_error_deg'], rot, v.get('mean_rotation_error_deg_std'))} | "
             f"{_fmt(100 * v['recall'], 0, 100 * v['recall_std'] if 'recall_std' in v else None)} % | "
-            f"{v['train_seconds']:.0f} |"
+            + "".join(f"{_fmt(100 * v['field_recall'][lv['key']], 0)} % | " for lv in levels)
+            + f"{v['train_seconds']:.0f} |"
+            + (f" {_fmt(100 * v['refined_share'], 0)} % | {_fmt(v['refine_ms_per_frame'], 0)} |" if "refined_share" in v
+               else " – | – |" if refined else "")
         )
     return "\n".join(lines)
 
@@ -354,6 +305,9 @@ def write_markdown(path: Path, results: dict) -> Path:
             f"{'validation' if results['validation'] else 'test'} frames; translation in {cap['units']}. "
             f"Recall: {cap['recall_note']}.",
             "",
+            f"Recall at the field's levels (ACE, DSAC*, hloc: 2 cm/2°, 5 cm/5°, 10 cm/10°, 25 cm/2°) in "
+            f"{cap['units']}: {cap['field_scale']['note']}. Failures: {cap['failures']}.",
+            "",
             f"Budget (every trained variant): {_budget_text(cap['budget'])}. "
             f"Caches (embeddings + view graphs): {cap['prepare_seconds']:.0f} s.",
             "",
@@ -370,17 +324,20 @@ def write_markdown(path: Path, results: dict) -> Path:
 
 def command_line(args: argparse.Namespace, captures: list[str], variants: list[str], seeds: list[int]) -> str:
     """The command that reproduces this benchmark (every option explicit)."""
+    packaged = [c for c in captures if c in packaged_names() and not any(Path(p).stem == c for p in args.specs)]
     parts = [
         "transcamp",
         "bench",
         "accuracy",
         "--captures",
-        ",".join(captures),
+        ",".join(packaged),
         "--variants",
         ",".join(variants),
         "--seed",
         ",".join(map(str, seeds)),
     ]
+    for path in args.specs:
+        parts += ["--capture", str(path)]
     if args.data is not None:
         parts += ["--data", str(args.data)]
     parts += ["--out", str(args.out)]
@@ -405,8 +362,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--captures",
-        default=DEFAULT_CAPTURES,
-        help=f"comma-separated, of {', '.join(CAPTURES)} " f"(default {DEFAULT_CAPTURES})",
+        default=None,
+        help=f"comma-separated packaged captures, of {', '.join(packaged_names())} (default {DEFAULT_CAPTURES} "
+        "when no --capture is given)",
+    )
+    parser.add_argument(
+        "--capture",
+        dest="specs",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="a capture spec file (YAML, see transcamp.bench.captures; repeatable), after --captures",
     )
     parser.add_argument(
         "--variants", default=",".join(VARIANTS), help="comma-separated variants (default: all)"
@@ -488,7 +454,8 @@ def _prepare(cfg: dict, cache: Path, variants: list[str], device: str, progress:
 
 def bench_capture(
     args,
-    capture: str,
+    spec: CaptureSpec,
+    names: list[str],
     variants: list[str],
     seeds: list[int],
     data: Path,
@@ -497,16 +464,17 @@ def bench_capture(
     counter: list[int],
 ) -> dict:
     """Caches, every variant and seed, and the CDF plot of one capture -> its results entry."""
+    capture = spec.name
 
-    spec = CAPTURES[capture]
-    root = data / spec.folder
+    root = Path(spec.root) if Path(spec.root).is_absolute() else data / spec.root
     if not root.is_dir():
-        raise TransCampError(f"--data {data}: no {spec.folder}/ folder (the captures live in ../shared/data)")
-    k = load_config(spec.config, [f"data.root={root}"])["data"]["split_every"]
-    if args.validation:
-        root = derive_validation(capture, root, out / "validation-data" / capture, k)
-    user_sets = _capture_sets(args.overrides, capture)
-    sets = [f"data.root={root}", f"cache.dir={cache}", f"train.device={args.device}"]
+        raise TransCampError(f"{spec.path}: root: no folder {root} (the shared captures live in ../shared/data; "
+                             "see --data)")
+    if args.validation and spec.validation_every is None:
+        raise TransCampError(f"--validation: {spec.path} has no validation rule (validation: {{every: K}})")
+    user_sets = [*spec.overrides, *_capture_sets(args.overrides, capture, names)]
+    sets = [*spec.data_sets(data), f"cache.dir={cache}", f"train.device={args.device}"]
+    sets += [f"data.holdout_every={spec.validation_every}"] if args.validation else []
     sets += [f"train.steps={args.steps}"] if args.steps is not None else []
     sets += user_sets
 
@@ -519,12 +487,19 @@ def bench_capture(
         config("transcamp", seeds[0]), cache, variants, args.device, progress, out / capture / "prepare.json"
     )
     part = parts[0]
-    thresholds = (spec.recall, *DEFAULT_THRESHOLDS)
+    levels, scale, scale_note = spec.metric_levels(part.units, training_spread(np.stack([f.t for f in part.train])))
     th = spec.recall
+    thresholds = tuple(dict.fromkeys((th, *levels, *DEFAULT_THRESHOLDS)))
     entry: dict = {
-        "protocol": f"every {k}th frame is test" if k else "official split",
-        "split_every": k,
+        "spec": str(spec.path),
+        "protocol": spec.protocol() + (f"; validation: every {spec.validation_every}th training frame held out, "
+                                       "test frames unused" if args.validation else ""),
+        "split_every": spec.split if isinstance(spec.split, int) else None,
         "units": part.units,
+        "field_levels": [{"key": t.key, "translation": t.translation, "rotation_deg": t.rotation_deg}
+                         for t in levels],
+        "field_scale": {"units_per_metre": scale, "note": scale_note},
+        "failures": FAILURE_RULE,
         "train_frames": len(part.train),
         "test_frames": len(part.test),
         "recall_threshold": {"key": th.key, "translation": th.translation, "rotation_deg": th.rotation_deg},
@@ -538,15 +513,16 @@ def bench_capture(
     curves = {}
     for variant in variants:
         records = []
-        for seed in seeds[:1] if variant == "retrieval" else seeds:
+        base, refine = variant.removesuffix(REFINE_SUFFIX), variant.endswith(REFINE_SUFFIX)
+        for seed in seeds[:1] if base == "retrieval" else seeds:
             counter[0] += 1
-            run_dir = out / capture / (variant if variant == "retrieval" else f"{variant}-seed{seed}")
+            run_dir = out / capture / (base if base == "retrieval" else f"{base}-seed{seed}")
             print(
                 f"[bench accuracy] ({counter[0]}/{counter[1]}) {capture} {variant} seed {seed}: {run_dir}",
                 flush=True,
             )
             record, reused = bench_run(
-                config(variant, seed), run_dir, thresholds, args.device, args.force, progress, args.test_skip
+                config(base, seed), run_dir, thresholds, args.device, args.force, progress, args.test_skip, refine
             )
             s = record["summary"]
             print(
@@ -556,7 +532,7 @@ def bench_capture(
                 flush=True,
             )
             records.append(record)
-        entry["variants"][variant] = aggregate(records, th.key)
+        entry["variants"][variant] = aggregate(records, th.key, [t.key for t in levels])
         curves[variant] = (
             np.concatenate([r["translation_errors"] for r in records]),
             np.concatenate([r["rotation_errors_deg"] for r in records]),
@@ -573,8 +549,15 @@ def bench_capture(
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    captures = _names(args.captures, tuple(CAPTURES), "--captures")
-    variants = _names(args.variants, VARIANTS, "--variants")
+    specs = [load_spec(n) for n in _names(args.captures, packaged_names(), "--captures")] if args.captures or \
+        not args.specs else []
+    if not specs and not args.specs:
+        specs = [load_spec(n) for n in DEFAULT_CAPTURES.split(",")]
+    specs += [load_spec(p) for p in args.specs]
+    captures = [s.name for s in specs]
+    if len(set(captures)) != len(captures):
+        raise TransCampError(f"--captures/--capture: a capture is named twice ({', '.join(captures)})")
+    variants = _names(args.variants, BENCH_VARIANTS, "--variants")
     seeds = _seeds(args.seed)
     for name in ("steps", "test_skip"):
         value = getattr(args, name)
@@ -594,11 +577,10 @@ def run(args: argparse.Namespace) -> int:
         "validation": bool(args.validation),
         "captures": {},
     }
-    counter = [0, len(captures) * sum(1 if v == "retrieval" else len(seeds) for v in variants)]
-    for capture in captures:
-        results["captures"][capture] = bench_capture(
-            args, capture, variants, seeds, data, out, cache, counter
-        )
+    counter = [0, len(captures) * sum(1 if v.startswith("retrieval") else len(seeds) for v in variants)]
+    for spec in specs:
+        results["captures"][spec.name] = bench_capture(args, spec, captures, variants, seeds, data, out, cache,
+                                                       counter)
     results["seconds_total"] = sum(c["seconds"] for c in results["captures"].values())
     results["seconds_this_invocation"] = time.perf_counter() - started
     (out / "results.json").write_text(json.dumps(json_safe(results), indent=2) + "\n")

@@ -30,8 +30,15 @@ __all__ = ["Dataset", "Frame", "FORMATS", "load_dataset"]
 
 
 def load_dataset(format: str, root, scene: str | None = None, split_every: int | None = None,
-                 skip_unreadable: bool = False) -> Dataset:
-    """Read a dataset from disk with its train/test split assigned to every frame."""
+                 skip_unreadable: bool = False, holdout_every: int | None = None,
+                 test_sequences: list[str] | None = None) -> Dataset:
+    """Read a dataset from disk with its train/test split assigned to every frame.
+
+    ``holdout_every`` K makes a validation dataset: the test frames are left out and every K-th
+    training frame (the every-k-th rule of :mod:`.splits`) takes their place as the "test" split,
+    so that settings are chosen without looking at the test frames. ``test_sequences`` names the
+    test sequences (every other sequence is training), in place of the official split.
+    """
     if format not in FORMATS:
         raise TransCampError(f"unknown --format {format!r}: choose from {', '.join(FORMATS)}")
     root = Path(root).expanduser().absolute()  # frames carry absolute image paths
@@ -47,5 +54,23 @@ def load_dataset(format: str, root, scene: str | None = None, split_every: int |
         if k is None:
             raise TransCampError(f"{format} dataset at {dataset.root}: no split; pass --split-every K")
         every_kth(dataset.frames, k)
+    if test_sequences:
+        missing = sorted(set(test_sequences) - {f.sequence for f in dataset.frames})
+        if missing:
+            raise TransCampError(f"{format} dataset at {dataset.root}: test_sequences names sequence(s) "
+                                 f"{', '.join(missing)} that it does not have")
+        for f in dataset.frames:
+            f.split = "test" if f.sequence in test_sequences else "train"
+    if holdout_every is not None:
+        dataset.frames = every_kth([f for f in dataset.frames if f.split == "train"], holdout_every)
+        dataset.validation = True
     dataset.frames.sort(key=lambda f: (f.sequence, f.index, f.name))
     return dataset
+
+
+def load_section(section: dict, skip_unreadable: bool = False) -> Dataset:
+    """The dataset of one ``data`` section of a run config (``format, root, scene, split_every,
+    holdout_every``)."""
+    return load_dataset(section["format"], section["root"], scene=section.get("scene"),
+                        split_every=section.get("split_every"), skip_unreadable=skip_unreadable,
+                        holdout_every=section.get("holdout_every"), test_sequences=section.get("test_sequences"))

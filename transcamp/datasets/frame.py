@@ -46,6 +46,7 @@ class Dataset:
     frames: list[Frame]
     skipped: list[str] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)
+    validation: bool = False   # the "test" split holds out training frames (``load_dataset(holdout_every=K)``)
 
     def split(self, name: str) -> list[Frame]:
         """Frames of split ``name`` sorted by (sequence, index); raises when there are none."""

@@ -18,6 +18,8 @@ from transcamp.errors import TransCampError
 from transcamp.graph.cache import PAIR_MODES, GraphCache, GraphSettings, select_pairs
 from transcamp.graph.features import METHODS
 from transcamp.io import dataset_cache_dir, write_atomic_json
+from transcamp.refine.map import build_map, format_map_stats
+from transcamp.refine.settings import RefineSettings
 
 SETTING_KEYS = tuple(f for f in GraphSettings.__dataclass_fields__)
 
@@ -157,6 +159,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-ref", type=int, default=None, help="normalising count of m_ij (default: max_keypoints)")
     parser.add_argument("--no-intrinsics", action="store_true", help="fundamental matrix even when K is known")
     parser.add_argument("--two-view", action="store_true", help="initialise edges with the two-view relative pose")
+    parser.add_argument("--map", action="store_true",
+                        help="also triangulate the map of the training views (for --refine, docs/refine.md) and "
+                             "report its points, track lengths and reprojection error")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -176,8 +181,8 @@ def config_from_args(args: argparse.Namespace) -> dict:
     if args.cache is not None:
         sets.append(f"cache.dir={args.cache}")
     for text in args.overrides:
-        if not text.strip().startswith("graph."):
-            raise TransCampError(f"--set {text}: prepare takes graph settings only (graph.KEY=VALUE)")
+        if not text.strip().startswith(("graph.", "refine.")):
+            raise TransCampError(f"--set {text}: prepare takes graph and refine settings only (graph.KEY=VALUE)")
     return load_config(args.config, sets + list(args.overrides))
 
 
@@ -188,4 +193,10 @@ def run(args: argparse.Namespace) -> int:
     cache = prepare_graph_cache(frames, cache_root(cfg), cfg["graph"], progress=not args.quiet)
     print(format_stats(cache.summary))
     print(f"graph cache in {cache.root}; statistics written to {cache.match_dir / 'stats.json'}")
+    if args.map:
+        train = ds.split("train")
+        if args.split != "train":
+            cache = prepare_graph_cache(train, cache_root(cfg), cfg["graph"], progress=not args.quiet)
+        smap = build_map(train, cache, RefineSettings.from_config(cfg["refine"]), progress=not args.quiet)
+        print(format_map_stats(smap.stats, smap.path))
     return 0

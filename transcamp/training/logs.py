@@ -6,14 +6,16 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from pathlib import Path
 
 from transcamp.io import write_atomic_text
 from transcamp.metrics import json_safe
 
 CSV_COLUMNS = ("step", "epoch", "lr", "loss", "rel_rot", "rel_trans", "abs_rot", "abs_trans",
-               "val_median_translation_error", "val_median_rotation_error_deg",
-               "val_mean_translation_error", "val_mean_rotation_error_deg", "seconds")
+               *(f"{split}_{stat}" for split in ("val", "test") for stat in (
+                   "median_translation_error", "median_rotation_error_deg", "mean_translation_error",
+                   "mean_rotation_error_deg")), "seconds")
 
 
 class MetricsLog:
@@ -53,7 +55,7 @@ class MetricsLog:
         if self.tb is not None:
             for key, value in row.items():
                 if key != "step" and isinstance(value, (int, float)):
-                    self.tb.add_scalar(key.replace("val_", "val/"), value, row["step"])
+                    self.tb.add_scalar(re.sub(r"^(val|test)_", r"\1/", key), value, row["step"])
 
     def flush(self) -> None:
         if not self.enabled:

@@ -51,8 +51,13 @@ from transcamp.training.state import rng_state, seed_everything, set_rng_state
 
 
 def evaluate_parts(model, parts: list[Part], cfg: dict, device) -> dict:
-    """Median / mean errors on the test split of every part (world units)."""
+    """Median / mean errors on the evaluation split of every part (world units).
 
+    With ``data.holdout_every`` that split holds out training frames and the figures are
+    ``val_*``; otherwise it is the test split, and the figures are ``test_*``: for watching a run
+    only, never for choosing settings (choose on a holdout, as ``bench accuracy --validation``).
+    """
+    prefix = "val" if parts and all(p.validation for p in parts) else "test"
     out: dict[str, float] = {}
     te_all, re_all = [], []
     for part in parts:
@@ -66,13 +71,15 @@ def evaluate_parts(model, parts: list[Part], cfg: dict, device) -> dict:
         te_all.append(te)
         re_all.append(re)
         if len(parts) > 1:
-            out[f"val_{part.label}_median_translation_error"] = float(np.median(te))
-            out[f"val_{part.label}_median_rotation_error_deg"] = float(np.median(re))
+            out[f"{prefix}_{part.label}_median_translation_error"] = float(np.median(te))
+            out[f"{prefix}_{part.label}_median_rotation_error_deg"] = float(np.median(re))
     if not te_all:
         return out
     te, re = np.concatenate(te_all), np.concatenate(re_all)
-    out.update(val_median_translation_error=float(np.median(te)), val_median_rotation_error_deg=float(np.median(re)),
-               val_mean_translation_error=float(te.mean()), val_mean_rotation_error_deg=float(re.mean()))
+    out.update({f"{prefix}_median_translation_error": float(np.median(te)),
+                f"{prefix}_median_rotation_error_deg": float(np.median(re)),
+                f"{prefix}_mean_translation_error": float(te.mean()),
+                f"{prefix}_mean_rotation_error_deg": float(re.mean())})
     return out
 
 

@@ -1,0 +1,14 @@
+# roof: nerfstudio video walking along a roof's parapet over a town, 302 frames at 480x270 (the
+# transforms.json intrinsics are stated for 1920x1080; the reader scales them to the files).
+# COLMAP poses in scene units (about 0.27 su per frame). Protocol of ../shared/data/README.md:
+# frames sorted by file name, every 8th frame is test (indices 7, 15, ...): 265 train / 37 test.
+name: roof
+format: nerf
+root: roof
+split: {every: 8}
+config: fox
+recall:
+  translation: 0.25
+  rotation_deg: 5.0
+  note: "0.25 scene units and 5 deg: about one frame step of the video (median 0.27 su apart)"
+validation: {every: 8}

@@ -32,7 +32,9 @@ def test_fast_demo_outputs_and_resume(tmp_path, capsys):
             assert (out / "eval" / variant / name).is_file(), (variant, name)
     assert (out / "eval" / "transcamp" / "graph.png").is_file()
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["mode"] == "fast" and set(summary["metrics"]) == {"transcamp", "posenet"}
+    assert summary["mode"] == "fast" and set(summary["metrics"]) == {"transcamp", "posenet", "transcamp+refine"}
+    assert 0 <= summary["refine"]["refined_share"] <= 1 and "transcamp+refine" in printed
+    assert (out / "eval" / "transcamp-refine" / "predictions_raw.txt").is_file()
     assert set(summary["transcamp_beats_posenet"]) == {"median_translation", "median_rotation"}
 
     again = run_demo(out, fast=True, device="cpu", progress=False)

@@ -4,10 +4,12 @@ Stages, each skipped when its result is already in ``--out`` (so an interrupted 
 
 1. ``synth`` – render the scene into ``OUT/scene`` (7Scenes layout);
 2. ``prepare`` – embeddings, features and matches of both splits into ``OUT/cache``
-   (``train.load_parts``; training and evaluation read them back);
+   (``data.load_parts``; training and evaluation read them back);
 3. ``train`` – ``transcamp`` and ``posenet`` with the packaged ``synth`` config into
    ``OUT/runs/VARIANT`` (resumed from its checkpoint when cut short);
-4. ``eval`` – ``transcamp eval`` of both runs into ``OUT/eval/VARIANT``;
+4. ``eval`` – ``transcamp eval`` of both runs into ``OUT/eval/VARIANT``, and of the transcamp
+   run with ``--refine`` (geometric refinement against the training views) into
+   ``OUT/eval/transcamp-refine``;
 5. the side-by-side table (printed, ``OUT/table.txt``), ``OUT/summary.json`` (metrics, stage
    times), ``OUT/cdf.png`` (both methods, paper Fig. 4) and ``OUT/trajectory.png``.
 
@@ -37,6 +39,7 @@ from transcamp.synth import synthesize
 from transcamp.training.loop import train
 
 VARIANTS = ("transcamp", "posenet")
+REFINED = "transcamp+refine"  # the transcamp run, evaluated with --refine (shown beside the raw poses)
 
 SETTINGS = {
     "full": {"scene": {"num_sequences": 4, "frames_per_sequence": 100, "test_sequences": 1},
@@ -167,11 +170,22 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
               f"{results[variant].units}, {results[variant].summary['median_rotation_error_deg']:.2f} deg "
               f"({times[f'eval_{variant}']:.1f} s)", flush=True)
 
+    t0 = time.perf_counter()
+    refined = REFINED.removesuffix("+refine")
+    results[REFINED] = evaluate_run(out / "runs" / refined, "test", out / "eval" / f"{refined}-refine", device,
+                                    progress=False, refine=True)
+    times["eval_refine"] = time.perf_counter() - t0
+    share = results[REFINED].summary["refine"]["refined_share"]
+    print(f"[demo] eval {REFINED} (map of the training views, then per-frame and window refinement): median "
+          f"{results[REFINED].summary['median_translation_error']:.3f} {results[REFINED].units}, "
+          f"{results[REFINED].summary['median_rotation_error_deg']:.2f} deg, {100 * share:.0f} % of frames refined "
+          f"({times['eval_refine']:.1f} s)", flush=True)
+
     summaries = {v: r.summary for v, r in results.items()}
     table = side_by_side(summaries)
     units = results[VARIANTS[0]].units
     plot_cdf(out / "cdf.png", {v: (r.translation_errors, r.rotation_errors_deg) for v, r in results.items()},
-             units=units, title="synthetic scene, test split: TransCamP vs PoseNet")
+             units=units, title="synthetic scene, test split: TransCamP (raw and refined) vs PoseNet")
     plot_trajectory(out / "trajectory.png", results[VARIANTS[0]].t_gt, {v: r.t for v, r in results.items()},
                     units=units, title="synthetic scene, test trajectory (top-down)")
     times["total"] = time.perf_counter() - start
@@ -184,7 +198,8 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
                "metrics": {v: {k: s[k] for k in ("median_translation_error", "mean_translation_error",
                                                   "median_rotation_error_deg", "mean_rotation_error_deg",
                                                   "recall", "num_frames")} for v, s in summaries.items()},
-               "eval_dirs": {v: str(r.out_dir) for v, r in results.items()}}
+               "eval_dirs": {v: str(r.out_dir) for v, r in results.items()},
+               "refine": {k: v for k, v in results[REFINED].summary["refine"].items() if k not in ("raw", "settings")}}
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
     (out / "table.txt").write_text(table + "\n")
     print()

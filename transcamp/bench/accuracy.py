@@ -375,7 +375,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="a capture spec file (YAML, see transcamp.bench.captures; repeatable), after --captures",
     )
     parser.add_argument(
-        "--variants", default=",".join(VARIANTS), help="comma-separated variants (default: all)"
+        "--variants", default=",".join(VARIANTS),
+        help="comma-separated variants (default: every trained variant and retrieval); VARIANT+refine scores the "
+        "same run with `transcamp eval --refine` (e.g. transcamp+refine, retrieval+refine)"
     )
     parser.add_argument(
         "--steps", type=int, default=None, help="training steps of every variant (default: config's)"

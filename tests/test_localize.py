@@ -45,10 +45,17 @@ def test_folder_unordered_and_sequential(run_dir, query_folder, synth_scene, tmp
     assert text.startswith("# transcamp localize: run ") and "unordered windows of 4" in text
     assert read_no_edges(out) == ["zz-blank.png"]
 
+    unordered = localize(run_dir / "checkpoint.pt", query_folder, tmp_path / "u.txt", sequential=False, window=3,
+                         device="cpu", intrinsics=K, progress=False)
+    # similarity windows: one per image, the image first, then two others
+    assert [w[0] for w in unordered.windows] == list(range(len(names)))
+    assert all(len(set(w)) == 3 for w in unordered.windows)
+
     seq = tmp_path / "seq.txt"
     result = localize(run_dir / "checkpoint.pt", query_folder, seq, sequential=True, window=3, device="cpu",
                       intrinsics=K, progress=False)
     assert result.mode == "sequential" and result.window == 3
+    assert sorted(i for w in result.windows for i in w) == list(range(len(names)))  # a tiling, not neighbours
     assert read_poses(seq).names == names and "zz-blank.png" in read_no_edges(seq)
 
 

@@ -28,6 +28,8 @@ VARIANTS = NETWORK_VARIANTS + ("retrieval",)
 SINGLE_IMAGE_VARIANTS = ("posenet", "retrieval")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 FREEZE_MODES = ("all", "partial", "none")
+# where a frozen backbone runs on the CPU (transcamp.model.runtime; docs/usage.md, "Speed")
+BACKBONE_RUNTIMES = ("auto", "torch", "onnxruntime", "openvino")
 
 DEFAULTS: dict[str, Any] = {
     "data": {
@@ -48,6 +50,8 @@ DEFAULTS: dict[str, Any] = {
         "freeze": "all",
         "lr_scale": 1.0,
         "train_bn": False,
+        "runtime": "auto",          # frozen backbone on the CPU: auto, torch, onnxruntime or openvino
+        "threads": None,            # threads of the frozen backbone (null: the usable cores)
     },
     "graph": {
         "window": 8,
@@ -67,6 +71,7 @@ DEFAULTS: dict[str, Any] = {
         "two_view": False,
         "corr_per_edge": 32,
         "n_ref": None,
+        "workers": None,            # processes for features and matching in prepare (null: the usable cores)
     },
     "model": {"variant": "transcamp"},
     "loss": {
@@ -99,7 +104,7 @@ DEFAULTS: dict[str, Any] = {
         "amp": False,
         "amp_dtype": "bfloat16",
         "device": "auto",
-        "threads": None,
+        "threads": 1,               # PyTorch threads of the network (training, eval, localize); null: PyTorch's
     },
     # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
     # pixel thresholds are in feature-image pixels (graph.long_side)
@@ -379,8 +384,11 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
             number(f"graph.{key}", cfg["graph"][key], positive=key != "neighbours", integer=True)
     for key in ("ratio", "threshold"):
         number(f"graph.{key}", cfg["graph"][key], positive=True)
-    if cfg["train"]["threads"] is not None:
-        number("train.threads", cfg["train"]["threads"], positive=True, integer=True)
+    for section, key in (("train", "threads"), ("backbone", "threads"), ("graph", "workers")):
+        if cfg[section][key] is not None:
+            number(f"{section}.{key}", cfg[section][key], positive=True, integer=True)
+    need(cfg["backbone"]["runtime"] in BACKBONE_RUNTIMES, "backbone.runtime",
+         f"unknown runtime {cfg['backbone']['runtime']!r} (one of {', '.join(BACKBONE_RUNTIMES)})")
     ref = cfg["refine"]
     for key in ("map_neighbours", "min_track", "views", "min_inliers", "window_min_inliers", "window_iterations",
                 "ransac_iterations"):

@@ -27,7 +27,8 @@ def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, 
     """Cached frozen-backbone features of ``frames`` (``[1+copies,M,C]``)."""
     feats = compute_embeddings(frames, dataset_cache_dir(cache_root, frames), backbone_cfg["name"],
                                backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
-                               batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress)
+                               batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
+                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"))
     return feats if copies else feats.unsqueeze(0)
 
 

@@ -9,12 +9,21 @@ interrupted computation resumes where it stopped.
 Augmentation with a frozen backbone means cached features of photometrically augmented copies:
 ``copies=K`` stores K augmented versions of every frame (copy ``k`` of a frame is always made
 with the same seed, so the cache stays valid across runs).
+
+On the CPU the backbone runs in the fastest installed runtime (``transcamp.model.runtime``:
+ONNX Runtime, else OpenVINO, PyTorch as the fallback; ``runtime=`` or ``$TRANSCAMP_RUNTIME``
+picks one), on CUDA in PyTorch with AMP (float16). The runtime is not part
+of the cache key: a cache is filled by whichever runtime ran, and the CPU runtimes agree with
+PyTorch to ``runtime.ATOL`` (1e-4 absolute; measured ~1e-5 on features of magnitude 1-10), far
+below what the network can tell apart. CUDA AMP features differ from float32 by float16 rounding.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -25,6 +34,7 @@ from tqdm import tqdm
 from transcamp.errors import TransCampError
 from transcamp.io import write_atomic_torch
 from transcamp.model import build_backbone
+from transcamp.model.runtime import load_runtime_backbone, requested_runtime, resolve_runtime, resolve_threads
 from transcamp.preprocess import ImageNormalizer, augmented_copy, load_image
 
 _SHARD_RE = re.compile(r"^shard-(\d+)\.pt$")
@@ -86,33 +96,87 @@ def _pool(out) -> torch.Tensor:
 
 
 class BackboneEncoder:
-    """A frozen backbone and its image normaliser: image files -> pooled features [B,C]."""
+    """A frozen backbone and its image normaliser: images -> pooled features [B,C].
+
+    ``runtime``: ``auto`` (default; see ``transcamp.model.runtime``), ``torch``, ``onnxruntime`` or
+    ``openvino``; ``threads``: CPU threads of the backbone (None: ``$TRANSCAMP_BACKBONE_THREADS``,
+    else the usable cores). ``auto`` falls back to PyTorch, with a warning, when the export fails.
+    ``self.runtime`` names the runtime in use.
+    """
 
     def __init__(self, name: str, weights: str | None = "imagenet", short_side: int = 256,
-                 device: str | torch.device = "cpu"):
-
+                 device: str | torch.device = "cpu", runtime: str | None = None, threads: int | None = None,
+                 export_folder: str | Path | None = None):
         self.name, self.weights, self.short_side = name, weights, int(short_side)
         self.device = torch.device(device)
-        self.net = build_backbone(name, weights=str(weights), freeze="all").to(self.device).eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
+        self.threads = resolve_threads(threads)
         self.normalizer = ImageNormalizer.for_backbone(name)
+        self.net = self.session = None
+        self.runtime = resolve_runtime(runtime, self.device, str(weights))
+        if self.runtime != "torch":
+            try:
+                self.session = load_runtime_backbone(name, str(weights), self.runtime, self._torch_backbone,
+                                                     self.threads, export_folder)
+            except TransCampError as exc:
+                if requested_runtime(runtime) != "auto":
+                    raise
+                warnings.warn(f"backbone {name}: {exc}; running it in PyTorch", stacklevel=2)
+                self.runtime = "torch"
+        if self.runtime == "torch":
+            self.net = self._torch_backbone()
+            if self.device.type == "cpu":
+                self.net = self.net.to(memory_format=torch.channels_last)
 
-    @torch.no_grad()
+    def _torch_backbone(self):
+        net = build_backbone(self.name, weights=str(self.weights), freeze="all").to(self.device).eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        return net
+
+    def batch(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+        """uint8 HxWx3 images (same size) -> normalised ``[B,3,H,W]`` float32 (as ``ImageNormalizer``)."""
+        x = torch.from_numpy(np.ascontiguousarray(np.stack(images))).permute(0, 3, 1, 2).float() / 255.0
+        mean = torch.tensor(self.normalizer.mean, dtype=torch.float32)[:, None, None]
+        std = torch.tensor(self.normalizer.std, dtype=torch.float32)[:, None, None]
+        return (x - mean) / std
+
+    @torch.inference_mode()
     def encode(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """uint8 HxWx3 images (same size) -> [B,C] float32 features on the CPU."""
-        batch = torch.stack([self.normalizer(img) for img in images]).to(self.device)
-        return _pool(self.net(batch)).float().cpu()
+        if self.session is not None:  # the export normalises the uint8 images itself
+            return torch.from_numpy(self.session(np.stack(images)))
+        batch = self.batch(images)
+        if self.device.type == "cuda":
+            with torch.autocast("cuda", dtype=torch.float16):
+                out = self.net(batch.to(self.device).contiguous(memory_format=torch.channels_last))
+            return _pool(out).float().cpu()
+        with torch_threads(self.threads):
+            return _pool(self.net(batch.contiguous(memory_format=torch.channels_last))).float().clone()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """PyTorch's CPU threads set to ``n`` inside the block (the caller's setting restored)."""
+    before = torch.get_num_threads()
+    if n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n != before:
+            torch.set_num_threads(before)
 
 
 def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = "efficientnet_lite0",
                        weights: str | None = "imagenet", short_side: int = 256, copies: int = 0,
                        seed: int = 0, batch_size: int = 16, device: str | torch.device = "cpu",
-                       progress: bool = True, encoder: BackboneEncoder | None = None) -> torch.Tensor:
+                       progress: bool = True, encoder: BackboneEncoder | None = None, runtime: str | None = None,
+                       threads: int | None = None) -> torch.Tensor:
     """Pooled features of ``frames``: ``[M,C]``, or ``[1+copies,M,C]`` when ``copies > 0``.
 
     Entry 0 along the first axis is the plain image, entries ``1..copies`` augmented copies.
     Features already in ``cache_dir`` are read back, the rest computed and written batch by batch.
+    ``runtime`` / ``threads``: see :class:`BackboneEncoder` (used only when features are missing).
     """
 
     frames = list(frames)
@@ -129,7 +193,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
         todo = store.missing(names)
         if todo:
             if encoder is None:
-                encoder = BackboneEncoder(backbone, weights, short_side, device)
+                encoder = BackboneEncoder(backbone, weights, short_side, device, runtime, threads)
             label = f"embeddings {backbone}" + (f" (augmented copy {copy}/{copies})" if copy else "")
             bar = tqdm(total=len(todo), desc=label, unit="img", disable=not progress, leave=False)
             for start in range(0, len(todo), batch_size):

@@ -29,6 +29,31 @@ def resolve_device(requested: str = "auto", local_rank: int | None = None) -> to
         raise TransCampError(f"--device {requested!r}: not a device (cpu, cuda or cuda:N)") from exc
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def resolve_count(value: int | None, env: str, key: str) -> int:
+    """A per-stage thread or process count: ``value``, else ``$env``, else :func:`usable_cores`.
+
+    ``key`` names the config key in the error for a value that is not a positive integer.
+    """
+    raw = value if value else os.environ.get(env)
+    if not raw:
+        return usable_cores()
+    try:
+        n = int(raw)
+    except (TypeError, ValueError):
+        raise TransCampError(f"{key} (or ${env}) = {raw!r}: expected a positive integer") from None
+    if n < 1:
+        raise TransCampError(f"{key} (or ${env}) must be >= 1, got {n}")
+    return n
+
+
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
     try:
@@ -42,10 +67,7 @@ def cpu_model() -> str:
 
 def machine_report() -> dict:
     """CPU model, usable cores, threads, GPU, library versions and the load when the report is made."""
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
+    usable = usable_cores()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
         "cpu": cpu_model(),

@@ -38,8 +38,8 @@ import numpy as np
 from transcamp.data import embed
 from transcamp.datasets import Frame
 from transcamp.errors import TransCampError
-from transcamp.graph.cache import canonical
-from transcamp.graph.prepare import prepare_graph_cache
+from transcamp.graph.cache import canonical, prefetch_features
+from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
 from transcamp.io import check_output_file
 from transcamp.posefile import write_poses
@@ -68,6 +68,7 @@ class LocalizeResult:
     refine: Any = None              # RefineReport with --refine (q, t are then the refined poses)
     q_raw: np.ndarray | None = None
     t_raw: np.ndarray | None = None
+    windows: list | None = None     # the windows predicted (indices into names)
 
 
 def is_video(path: Path) -> bool:
@@ -243,14 +244,19 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             paths, root = list_images(images, every, pattern), images
         frames = query_frames(paths, root, sequential, K)
         cache_root = Path(cache_dir) if cache_dir is not None else work / "cache"
+        features = None  # local features in worker processes while the backbone runs (docs/usage.md, "Speed")
+        if run.uses_graph and window > 1:
+            features = prefetch_features(graph_cache_dir(frames, cache_root), graph_settings(run.config["graph"]),
+                                         frames, run.config["graph"].get("workers"))
         emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
         graph = None
-        if run.uses_graph and window > 1:
-            windows, _ = inference_windows(frames, window, skip, emb)
+        if features is not None:
+            features.wait()
+            windows, _ = inference_windows(frames, window, skip, emb, unordered=not sequential)
             graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
                                         pairs=window_pairs(frames, windows))
         q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
-                                      progress=progress, images=run.image_source())
+                                      progress=progress, unordered=not sequential, images=run.image_source())
         q_raw, t_raw = q, t
         if refine:
             queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
@@ -275,7 +281,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
     out = write_poses(out, names, q, t, comment="\n".join(header))
-    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw)
+    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw,
+                          extras.get("windows"))
 
 
 def read_no_edges(path: str | Path) -> list[str]:

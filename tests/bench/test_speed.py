@@ -11,6 +11,7 @@ import torch
 from transcamp.bench import speed
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
+from transcamp.model import runtime as rt
 
 STAGES = ("backbone", "features", "matching", "graph_construction", "posenet", "transcamp",
           "transcamp_no_temporal", "end_to_end")
@@ -28,7 +29,7 @@ def test_tiny_speed_run_writes_json(tmp_path, capsys):
     speed.configure_parser(parser)
     out = tmp_path / "speed.json"
     args = parser.parse_args(["--windows", "2", "--repeats", "1", "--out", str(out), "--threads", "1",
-                              "--max-keypoints", "256"])
+                              "--max-keypoints", "256", "--localize-frames", "0", "--backbone-threads", "1"])
     assert speed.run(args) == 0
     assert "end to end" in capsys.readouterr().out
     result = json.loads(out.read_text())
@@ -41,6 +42,14 @@ def test_tiny_speed_run_writes_json(tmp_path, capsys):
     for stage in ("backbone", "posenet", "transcamp", "end_to_end"):
         assert row[stage]["fps"] > 0 and "peak_rss_delta_mb" in row[stage] and "tracemalloc_peak_mb" in row[stage]
     assert row["matching"]["pairs"] == 1
+    runtimes = row["backbone_runtimes"]  # every installed runtime side by side, the old PyTorch path first
+    assert list(runtimes)[:2] == ["torch_contiguous", "torch"] and result["backbone_threads"] == 1
+    assert row["backbone"]["runtime"] in runtimes and result["backbone_runtime"].startswith(row["backbone"]["runtime"])
+    for r in ("onnxruntime", "openvino"):
+        assert (r in runtimes) == rt.installed(r)
+    for r in runtimes.values():
+        assert r["ms_per_frame"] > 0 and r["ms_per_frame_range"][0] <= r["ms_per_frame"] <= r["ms_per_frame_range"][1]
+    assert "localize" not in result and "localize_fps" not in result["targets"]
     t = result["targets"]
     assert t["window"] == 2 and t["graph_temporal_overhead"]["limit"] == 0.15 and t["end_to_end_fps"]["limit"] == 5
     assert isinstance(t["end_to_end_fps"]["met"], bool)
@@ -48,9 +57,27 @@ def test_tiny_speed_run_writes_json(tmp_path, capsys):
         assert result["profile"]["top_own_time"]
 
 
+def test_localize_is_timed_as_a_whole_process(tmp_path):
+    scene = tmp_path / "scene"
+    speed.render_frames(scene, 3, (160, 120))
+    run_dir = speed.untrained_run(tmp_path / "run", "synth", scene)
+    loc = speed.measure_localize(run_dir, scene, 3, repeats=1, modes=("sequential",), progress=False)
+    assert loc["frames"] == 3 and len(loc["sequential"]["seconds"]) == 1 and loc["sequential"]["fps"] > 0
+    assert loc["startup_seconds"][0] > 0 and "localize --checkpoint" in loc["command"]
+    assert "unordered" not in loc
+    result = {"device": "cpu", "device_name": "x", "torch_threads": 1, "image_size": [160, 120], "windows": {},
+              "targets": {"window": 2, "graph_temporal_overhead": {"value": 0.1, "limit": 0.15, "met": True},
+                          "end_to_end_fps": {"value": 6.0, "limit": 5, "met": True},
+                          "localize_fps": {"value": loc["sequential"]["fps"], "limit": 5, "met": False}},
+              "localize": {**loc, "config": "synth", "image_size": [160, 120]}}
+    assert "transcamp localize, 3 frames 160x120 (synth run), whole process: sequential" in speed.format_result(result)
+
+
 def test_bad_arguments():
     with pytest.raises(TransCampError, match="--windows"):
         speed._parse_windows("8,x")
+    with pytest.raises(TransCampError, match="--localize-frames"):
+        speed.bench([2], localize_frames=1)
     with pytest.raises(TransCampError, match="--size"):
         parse_size("341", "--size")
     with pytest.raises(TransCampError, match="--image-size '16x16': at least 32x32"):

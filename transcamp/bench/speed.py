@@ -3,7 +3,10 @@
 For every window size ``N`` one window of ``N`` synthetic frames (rendered at ``--size``,
 341x256 by default) goes through:
 
-* ``backbone`` – the frozen CNN on the ``N`` normalised images (what every variant pays);
+* ``backbone`` – the frozen CNN on the ``N`` images, in the runtime ``auto`` picks (what every
+  variant pays); ``backbone_runtimes`` times it in every installed runtime side by side
+  (``torch_contiguous``: PyTorch as before issue 16, ``torch``: channels_last + inference_mode,
+  ``onnxruntime``, ``openvino``), interleaved in one process, with ``--backbone-threads``;
 * ``graph_construction`` – local features of the ``N`` images, then matching and geometric
   verification of every pair of the window (``N (N - 1) / 2`` pairs, the test-time tiling;
   essential matrix with the scene's intrinsics, as in training) and assembly of the view graph;
@@ -12,6 +15,13 @@ For every window size ``N`` one window of ``N`` synthetic frames (rendered at ``
   after the backbone, on the precomputed features and graph;
 * ``end_to_end`` – features + matching + backbone + TransCamP network, per frame (the sum of
   the stage medians; peak memory the largest of the stages').
+
+``localize`` (``--localize-frames M``, 0 skips it) measures ``transcamp localize`` as a whole
+process, from images on disk to the poses file: ``M`` frames rendered at ``--size``, a run of the
+packaged ``--localize-config`` (untrained: speed does not depend on the weights), a fresh cache,
+``--sequential`` and ``--unordered`` alternating, ``--localize-repeats`` times each; frames/s =
+``M`` / wall time (median, min, max), next to the start-up time (``import transcamp.localize`` in a
+fresh process).
 
 Times are medians over ``--repeats`` runs (after one warm-up for the networks); memory is the peak over the timed
 runs: on CUDA ``torch.cuda.max_memory_allocated``, on CPU the peak resident-set growth sampled
@@ -31,6 +41,7 @@ import os
 import pstats
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -43,6 +54,8 @@ import numpy as np
 import torch
 
 from transcamp.cliargs import parse_size
+from transcamp.config import DEFAULTS, load_config
+from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphSettings
 from transcamp.graph.features import extract, load_gray
@@ -51,12 +64,18 @@ from transcamp.graph.viewgraph import build_graph, collate
 from transcamp.hardware import cpu_model, machine_report, resolve_device
 from transcamp.metrics import json_safe
 from transcamp.model import build_backbone, build_model
-from transcamp.preprocess import ImageNormalizer, load_image
+from transcamp.model.backbones import OUT_DIMS
+from transcamp.model.build import build_network, model_config
+from transcamp.model.runtime import describe, installed, resolve_runtime, resolve_threads
+from transcamp.preprocess import ImageNormalizer, PoseNormalizer, load_image
+from transcamp.runs import save_checkpoint, write_run_files
 from transcamp.synth import synthesize
 
 OVERHEAD_LIMIT = 0.15
 FPS_TARGET = 5.0
 NETWORKS = {"posenet": "posenet", "transcamp": "transcamp", "transcamp_no_temporal": "graph"}
+RUNTIME_ROWS = ("torch_contiguous", "torch", "onnxruntime", "openvino")
+LOCALIZE_MODES = ("sequential", "unordered")
 
 
 class PeakMemory:
@@ -136,6 +155,25 @@ def timed(fn: Callable[[], object], repeats: int, device, frames: int, warmup: b
             **mem.as_dict()}, value
 
 
+def interleaved(fns: dict[str, Callable[[], object]], repeats: int, frames: int) -> dict:
+    """Median (and range of) ms per frame of each ``fn``, timed in turn (rotating order) after a warm-up each."""
+    for fn in fns.values():
+        fn()
+    seconds: dict[str, list[float]] = {k: [] for k in fns}
+    keys = list(fns)
+    for r in range(repeats):
+        for k in keys[r % len(keys):] + keys[:r % len(keys)]:
+            t0 = time.perf_counter()
+            fns[k]()
+            seconds[k].append(time.perf_counter() - t0)
+    out = {}
+    for k, v in seconds.items():
+        s = statistics.median(v)
+        out[k] = {"seconds": s, "ms_per_frame": 1000 * s / frames, "fps": frames / s if s > 0 else float("inf"),
+                  "ms_per_frame_range": [1000 * min(v) / frames, 1000 * max(v) / frames]}
+    return out
+
+
 def render_frames(folder: Path, count: int, size: tuple[int, int], seed: int = 0) -> list[Path]:
     """``count`` consecutive frames of the synthetic scene (one hand-held sequence)."""
 
@@ -148,11 +186,16 @@ class Pipeline:
     """The stages of one window, from image files to poses."""
 
     def __init__(self, paths: list[Path], backbone_name: str, weights: str, device, graph_settings, model_cfg: dict,
-                 short_side: int):
-
-
+                 short_side: int, runtime: str | None = None, backbone_threads: int | None = None,
+                 compare_runtimes: bool = True):
         self.device = device
         self.settings = graph_settings
+        self.backbone_threads = resolve_threads(backbone_threads)
+        self.runtime = resolve_runtime(runtime, device, weights)
+        names = [r for r in RUNTIME_ROWS[1:] if r == self.runtime or (compare_runtimes and device.type == "cpu"
+                                                                      and installed(r))]
+        self.encoders = {r: BackboneEncoder(backbone_name, weights, short_side, device, r, self.backbone_threads)
+                         for r in names}
         self.backbone = build_backbone(backbone_name, weights, "all").to(device).eval()
         norm = ImageNormalizer.for_backbone(backbone_name)
         self.images = [load_image(p, short_side) for p in paths]
@@ -180,10 +223,15 @@ class Pipeline:
                    for i in range(n) for j in range(i + 1, n)}
         return build_graph([kp.size for kp in keypoints], matches, s.corr_per_edge)
 
-    def embed(self, n: int):
-        with torch.no_grad():
-            pooled, _ = self.backbone(self.image_tensors[:n].to(self.device))
-        return pooled
+    def embed(self, n: int, runtime: str | None = None):
+        """Pooled features of the first ``n`` images (uint8 on disk -> features) in ``runtime`` (default: auto's)."""
+        if runtime == "torch_contiguous":  # PyTorch as before issue 16: contiguous tensors, no_grad
+            with torch.no_grad(), torch_threads(self.backbone_threads):
+                return self.backbone(self.image_tensors[:n].to(self.device))[0]
+        return self.encoders[runtime or self.runtime].encode(self.images[:n]).to(self.device)
+
+    def runtime_rows(self) -> list[str]:
+        return (["torch_contiguous"] if self.device.type == "cpu" else []) + list(self.encoders)
 
     def batch(self, graph, feats) -> dict:
         batch = collate([graph])
@@ -215,16 +263,75 @@ def profile_window(pipe: Pipeline, n: int, top: int = 12) -> dict:
     return {"window": n, "total_seconds": round(total, 4), "top_own_time": entries}
 
 
+def startup_seconds() -> float:
+    """Wall time of a fresh ``python -c 'import transcamp.localize'`` (the command's start-up)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import transcamp.localize"], check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def untrained_run(run_dir: Path, config: str, data_root: Path) -> Path:
+    """A run folder of the packaged ``config`` with untrained weights (for timing only)."""
+    cfg = load_config(config, [f"data.root={data_root}", "train.steps=1"])
+    mc = model_config(cfg)
+    dim = OUT_DIMS[cfg["backbone"]["name"]]
+    net = build_network(cfg["model"]["variant"], mc, dim, cfg["backbone"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(run_dir / "checkpoint.pt", {"variant": cfg["model"]["variant"], "model": net.state_dict(),
+                                                "model_config": mc, "feature_dim": dim, "step": 0, "config": cfg})
+    write_run_files(run_dir, cfg, PoseNormalizer())
+    return run_dir
+
+
+def measure_localize(run_dir: Path, scene: Path, frames: int, repeats: int, modes=LOCALIZE_MODES,
+                     progress: bool = True) -> dict:
+    """``transcamp localize`` of the ``frames`` images of ``scene/seq-01`` as a whole process, per mode."""
+    out: dict = {"frames": frames, "startup_seconds": [], "definition": (
+        "wall time of `python -m transcamp localize` (fresh process, fresh cache) from images on disk to the poses "
+        "file; fps = frames / wall time")}
+    walls: dict[str, list[float]] = {m: [] for m in modes}
+    with tempfile.TemporaryDirectory(prefix="transcamp-localize-bench-") as tmp:
+        for r in range(repeats):
+            for mode in modes:
+                cmd = [sys.executable, "-m", "transcamp", "localize", "--checkpoint", str(run_dir), "--images",
+                       str(scene / "seq-01"), "--glob", "*.color.png", "--intrinsics", str(scene / "intrinsics.txt"),
+                       "--out", str(Path(tmp) / f"{mode}-{r}.txt"), f"--{mode}", "--device", "cpu", "--quiet"]
+                if progress:
+                    print(f"[bench speed] localize {mode} {r + 1}/{repeats} ...", file=sys.stderr, flush=True)
+                t0 = time.perf_counter()
+                done = subprocess.run(cmd, capture_output=True, text=True)
+                wall = time.perf_counter() - t0
+                if done.returncode != 0:
+                    raise TransCampError(f"bench speed: transcamp localize failed: {done.stderr.strip()[-2000:]}")
+                walls[mode].append(wall)
+            out["startup_seconds"].append(startup_seconds())
+    out["command"] = " ".join(cmd[2:]).replace(str(Path(tmp)), "OUT")
+    for mode, v in walls.items():
+        med = statistics.median(v)
+        out[mode] = {"seconds": v, "median_seconds": med, "fps": frames / med,
+                     "fps_range": [frames / max(v), frames / min(v)]}
+    return out
+
+
 def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tuple[int, int] = (341, 256),
           backbone: str = "efficientnet_lite0", weights: str = "imagenet", model_cfg: dict | None = None,
           features: str = "sift", max_keypoints: int = 1024, threads: int | None = None, profile: bool = True,
-          progress: bool = True) -> dict:
-    """Measure every stage at every window size; returns the JSON-ready result."""
+          progress: bool = True, runtime: str | None = None, backbone_threads: int | None = None,
+          localize_frames: int = 0, localize_repeats: int = 3, localize_config: str = "synth",
+          localize_modes=LOCALIZE_MODES) -> dict:
+    """Measure every stage at every window size (and ``transcamp localize``); returns the JSON-ready result.
+
+    ``threads``: PyTorch's threads for the networks (None: PyTorch's default); the backbone runs
+    with ``backbone_threads`` (None: the usable cores) in ``runtime`` (None: auto).
+    """
 
     if not windows or any(n < 1 for n in windows):
         raise TransCampError(f"--windows must be positive integers, got {windows}")
     if repeats < 1:
         raise TransCampError(f"--repeats must be >= 1, got {repeats}")
+    if localize_frames < 0 or localize_frames == 1 or localize_repeats < 1:
+        raise TransCampError(f"--localize-frames must be 0 or >= 2 and --localize-repeats >= 1, got "
+                             f"{localize_frames} and {localize_repeats}")
     if threads:
         torch.set_num_threads(threads)
     dev = resolve_device(device)
@@ -241,9 +348,11 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
         "windows": {},
     }
     with tempfile.TemporaryDirectory(prefix="transcamp-speed-") as tmp:
-        paths = render_frames(Path(tmp) / "scene", max(max(windows), 2), size)
+        paths = render_frames(Path(tmp) / "scene", max(max(windows), 2, localize_frames), size)
         short = min(size)
-        pipe = Pipeline(paths, backbone, weights, dev, settings, model_cfg, short)
+        pipe = Pipeline(paths, backbone, weights, dev, settings, model_cfg, short, runtime, backbone_threads)
+        result["backbone_runtime"] = describe(pipe.runtime, pipe.backbone_threads)
+        result["backbone_threads"] = pipe.backbone_threads
         result["model"]["parameters"] = {k: int(sum(p.numel() for p in m.parameters()))
                                          for k, m in pipe.networks.items()}
         for n in windows:
@@ -251,6 +360,9 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
                 print(f"[bench speed] window {n} ...", file=sys.stderr, flush=True)
             row: dict = {}
             row["backbone"], feats = timed(lambda n=n: pipe.embed(n), repeats, dev, n)
+            row["backbone"]["runtime"] = pipe.runtime
+            row["backbone_runtimes"] = interleaved(
+                {r: (lambda n=n, r=r: pipe.embed(n, r)) for r in pipe.runtime_rows()}, repeats, n)
             row["features"], kps = timed(lambda n=n: pipe.features(n), repeats, dev, n, warmup=False)
             row["matching"], graph = timed(lambda kps=kps: pipe.matching(kps), repeats, dev, n, warmup=False)
             row["matching"].update(pairs=n * (n - 1) // 2, edges=graph.num_edges)
@@ -288,6 +400,16 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
         missed = not (targets["graph_temporal_overhead"]["met"] and targets["end_to_end_fps"]["met"])
         if profile and missed:
             result["profile"] = profile_window(pipe, int(ref))
+        if localize_frames:
+            run_dir = untrained_run(Path(tmp) / "run", localize_config, Path(tmp) / "scene")
+            loc = measure_localize(run_dir, Path(tmp) / "scene", localize_frames, localize_repeats, localize_modes,
+                                   progress)
+            loc.update(config=localize_config, image_size=list(size))
+            result["localize"] = loc
+            fps = min(loc[m]["fps"] for m in localize_modes)
+            result["targets"]["localize_fps"] = {
+                "value": fps, "limit": FPS_TARGET, "met": bool(fps >= FPS_TARGET),
+                "definition": "transcamp localize as a whole process (median over repeats, the slower mode), frames/s"}
     return result
 
 
@@ -305,6 +427,27 @@ def format_result(result: dict) -> str:
     lines.append(f"target at N={t['window']}: network overhead {100 * o['value']:.1f} % of the backbone "
                  f"(limit {100 * o['limit']:.0f} %: {'met' if o['met'] else 'MISSED'}); end to end "
                  f"{f['value']:.2f} frames/s (target {f['limit']:g}: {'met' if f['met'] else 'MISSED'})")
+    rows = result["windows"].values()
+    rt_keys = [k for k in RUNTIME_ROWS if any(k in row.get("backbone_runtimes", {}) for row in rows)]
+    if rt_keys:
+        lines.append(f"backbone ms per frame by runtime ({result.get('backbone_threads')} threads; "
+                     f"used: {result.get('backbone_runtime')})")
+        lines.append(f"{'N':>4}" + "".join(f"{k:>20}" for k in rt_keys))
+        for n, row in result["windows"].items():
+            rts = row.get("backbone_runtimes", {})
+            lines.append(f"{n:>4}" + "".join(f"{rts[k]['ms_per_frame']:>20.1f}" if k in rts else f"{'-':>20}"
+                                             for k in rt_keys))
+    loc = result.get("localize")
+    if loc:
+        modes = [m for m in LOCALIZE_MODES if m in loc]
+        lines.append(f"transcamp localize, {loc['frames']} frames {loc['image_size'][0]}x{loc['image_size'][1]} "
+                     f"({loc['config']} run), whole process: " + "; ".join(
+                         f"{m} {loc[m]['fps']:.2f} frames/s ({lo:.2f}-{hi:.2f}, {loc[m]['median_seconds']:.1f} s)"
+                         for m in modes for lo, hi in [loc[m]["fps_range"]])
+                     + f"; start-up {statistics.median(loc['startup_seconds']):.1f} s")
+        t = result["targets"]["localize_fps"]
+        lines.append(f"target: localize {t['value']:.2f} frames/s (target {t['limit']:g}: "
+                     f"{'met' if t['met'] else 'MISSED'})")
     if "profile" in result:
         lines.append(f"profile of one window (N={result['profile']['window']}), top own time:")
         for e in result["profile"]["top_own_time"][:8]:
@@ -327,7 +470,21 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--windows", default="8,16,32,64", help="window sizes N (default 8,16,32,64)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (default 3)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
-    parser.add_argument("--threads", type=int, default=0, help="PyTorch CPU threads (default: PyTorch's choice)")
+    parser.add_argument("--threads", type=int, default=DEFAULTS["train"]["threads"] or 0,
+                        help="PyTorch CPU threads of the networks (default: train.threads' default, 1; 0: PyTorch's "
+                             "choice)")
+    parser.add_argument("--backbone-threads", type=int, default=0,
+                        help="threads of the backbone (default: the usable cores)")
+    parser.add_argument("--runtime", default=None, choices=("auto", "torch", "onnxruntime", "openvino"),
+                        help="backbone runtime of the pipeline (default: $TRANSCAMP_RUNTIME or auto); every installed "
+                             "runtime is timed side by side anyway")
+    parser.add_argument("--localize-frames", type=int, default=51, metavar="M",
+                        help="time `transcamp localize` of M rendered frames as a whole process (0: skip; default 51)")
+    parser.add_argument("--localize-repeats", type=int, default=3, help="runs per localize mode (default 3)")
+    parser.add_argument("--localize-config", default="synth",
+                        help="packaged config of the (untrained) run localize uses (default synth; kitti for "
+                             "KITTI-size images)")
+    parser.add_argument("--localize-modes", default="sequential,unordered", help="localize modes to time")
     parser.add_argument("--size", default="341x256", help="image size WxH (default 341x256, the paper's)")
     parser.add_argument("--backbone", default="efficientnet_lite0", help="backbone (default efficientnet_lite0)")
     parser.add_argument("--features", default="sift", choices=("sift", "orb"))
@@ -338,9 +495,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     model_cfg = {"hidden_dim": args.hidden_dim} if args.hidden_dim else {}
+    modes = [m.strip() for m in args.localize_modes.split(",") if m.strip()]
+    if not modes or any(m not in LOCALIZE_MODES for m in modes):
+        raise TransCampError(f"--localize-modes {args.localize_modes!r}: choose from {', '.join(LOCALIZE_MODES)}")
     result = bench(_parse_windows(args.windows), args.repeats, args.device, parse_size(args.size, "--size"),
                    args.backbone, model_cfg=model_cfg, features=args.features, max_keypoints=args.max_keypoints,
-                   threads=args.threads or None, profile=not args.no_profile)
+                   threads=args.threads or None, profile=not args.no_profile, runtime=args.runtime,
+                   backbone_threads=args.backbone_threads or None, localize_frames=args.localize_frames,
+                   localize_repeats=args.localize_repeats, localize_config=args.localize_config, localize_modes=modes)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(json_safe(result), indent=2) + "\n")

@@ -17,11 +17,17 @@ to the dataset root), hence one cache folder per dataset.
 
 from __future__ import annotations
 
+import atexit
+import ctypes
 import dataclasses
+import gc
 import hashlib
 import json
+import multiprocessing as mp
 import re
+import signal
 import sys
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
@@ -38,6 +44,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.viewgraph import ViewGraph, build_graph
+from transcamp.hardware import resolve_count
 from transcamp.io import write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
@@ -140,6 +147,185 @@ def global_descriptor(kp_gray: np.ndarray) -> np.ndarray:
 def canonical(a: str, b: str) -> tuple[str, str]:
     """The stored order of a pair (names sorted)."""
     return (a, b) if a <= b else (b, a)
+
+
+# --------------------------------------------------------------------------- one item (serial and pool alike)
+
+
+def feature_arrays(settings: GraphSettings, image: str | Path, name: str) -> dict[str, np.ndarray]:
+    """The feature file of one image: local features, global descriptor, time taken."""
+    t0 = time.perf_counter()
+    gray, scale = load_gray(image, settings.long_side)
+    kp = extract(gray, settings.features, settings.max_keypoints)
+    glob = global_descriptor(gray)
+    sec = time.perf_counter() - t0
+    return dict(xy=kp.xy, desc=kp.desc, size=np.array(kp.size, np.int64), scale=np.array(scale, np.float64),
+                response=kp.response, glob=glob, seconds=np.float64(sec), name=np.array(name))
+
+
+def read_keypoints(path: str | Path, method: str) -> Keypoints:
+    """The keypoints stored in a feature file."""
+    with np.load(path) as z:
+        return Keypoints(z["xy"], z["desc"], tuple(int(v) for v in z["size"]), tuple(float(v) for v in z["scale"]),
+                         method, z["response"])
+
+
+def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, K_b, a: str,
+                b: str) -> dict[str, np.ndarray]:
+    """The match file of frames ``a`` and ``b`` (canonical order): verified matches, score, time taken."""
+    use_k = settings.use_intrinsics and K_a is not None and K_b is not None
+    t0 = time.perf_counter()
+    m = match_pair(kp_a, kp_b, K_i=K_a if use_k else None, K_j=K_b if use_k else None, **settings.match_kwargs())
+    sec = time.perf_counter() - t0
+    rel = np.zeros(0, np.float32) if m.rel_init is None else m.rel_init
+    return dict(idx=m.idx, xy_i=m.xy_i, xy_j=m.xy_j, num_inliers=np.int64(m.num_inliers),
+                num_matches=np.int64(m.num_matches), score=np.float64(m.score), rel_init=rel,
+                seconds=np.float64(sec), names=np.array([a, b]))
+
+
+# --------------------------------------------------------------------------- process pool
+
+# Features and matching run in a pool of forked processes: fork copies the already imported
+# modules (no worker imports torch again) and costs milliseconds; the workers never touch torch's
+# or the runtimes' thread pools, and each runs OpenCV and BLAS single-threaded (one process per
+# core instead of threads fighting over the cores). Workers only compute (the functions above);
+# the parent writes every file, in the serial order, so the cache, the callbacks and what an
+# interrupted prepare leaves behind are those of the serial path.
+
+ENV_WORKERS = "TRANSCAMP_WORKERS"
+PAIR_CHUNK = 4   # pairs per task: consecutive pairs share frames, a worker keeps their keypoints
+_POOL: list = []  # [(workers, Pool)] while a pool is open
+_WORKER_KP: OrderedDict[str, Keypoints] = OrderedDict()
+
+
+def resolve_workers(workers: int | None = None) -> int:
+    """Processes for features and matching: ``workers``, else ``$TRANSCAMP_WORKERS``, else the usable cores."""
+    return resolve_count(workers, ENV_WORKERS, "graph.workers")
+
+
+def _blas_threads(n: int) -> None:
+    """Limit OpenBLAS (numpy's matrix products) to ``n`` threads in this process, where it is found."""
+    libs = set()
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                parts = line.split()
+                if len(parts) >= 6 and "openblas" in parts[-1].lower() and ".so" in parts[-1]:
+                    libs.add(parts[-1])
+    except OSError:
+        return
+    for lib in libs:
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for symbol in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                       "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(handle, symbol, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                break
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which ends the pool
+    torch.set_num_threads(1)  # as DataLoader workers do (torch re-creates its pool after a fork)
+    _blas_threads(1)  # OpenBLAS shuts its threads down before a fork: safe to set here
+
+
+def _features_task(args: tuple) -> dict[str, np.ndarray]:
+    return feature_arrays(*args)
+
+
+def _worker_keypoints(path: str, method: str) -> Keypoints:
+    if path in _WORKER_KP:
+        _WORKER_KP.move_to_end(path)
+        return _WORKER_KP[path]
+    kp = _WORKER_KP[path] = read_keypoints(path, method)
+    while len(_WORKER_KP) > 32:
+        _WORKER_KP.popitem(last=False)
+    return kp
+
+
+def _pairs_task(args: tuple) -> list[dict[str, np.ndarray]]:
+    settings, jobs = args
+    done = []
+    for path_a, path_b, K_a, K_b, a, b in jobs:
+        kp_a, kp_b = _worker_keypoints(path_a, settings.features), _worker_keypoints(path_b, settings.features)
+        done.append(pair_arrays(settings, kp_a, kp_b, K_a, K_b, a, b))
+    return done
+
+
+def worker_pool(workers: int):
+    """The process pool of ``workers`` processes (kept open for the next prepare), or None: serial.
+
+    Serial where ``fork`` is not available (Windows) or on macOS, where forking a process that
+    loaded system frameworks is unsafe.
+    """
+    if workers <= 1 or "fork" not in mp.get_all_start_methods() or sys.platform == "darwin":
+        return None
+    if _POOL and _POOL[0][0] == workers:
+        return _POOL[0][1]
+    close_pool()
+    # A forked child must never tear down a thread pool of its parent's (it would wait for threads
+    # that do not exist in the child): OpenCV's cannot even be resized there, so fork with OpenCV
+    # single-threaded and restore the parent's after; garbage (e.g. a dropped runtime session) is
+    # collected here, and what is left is frozen so that no child's collector frees it.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    gc.collect()
+    gc.freeze()
+    try:
+        pool = mp.get_context("fork").Pool(workers, initializer=_init_worker)
+    finally:
+        gc.unfreeze()
+        cv2.setNumThreads(threads)
+    _POOL.append((workers, pool))
+    return pool
+
+
+def close_pool() -> None:
+    """End the worker processes (also done at exit)."""
+    while _POOL:
+        _, pool = _POOL.pop()
+        pool.terminate()
+        pool.join()
+
+
+atexit.register(close_pool)
+
+
+class FeaturePrefetch:
+    """Local features of frames computed by the worker pool in the background (see :func:`prefetch_features`)."""
+
+    def __init__(self, cache: GraphCache, frames: Sequence, workers: int | None):
+        self.error: BaseException | None = None
+        worker_pool(resolve_workers(workers))  # forked now, from this thread, before other work starts threads
+
+        def work():
+            try:
+                cache.prepare(frames, [], progress=False, workers=workers)
+            except BaseException as exc:  # noqa: BLE001 - re-raised by wait()
+                self.error = exc
+
+        self._thread = threading.Thread(target=work, name="transcamp-features", daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        """Block until every feature file is written; re-raise what failed."""
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+
+
+def prefetch_features(cache_dir: str | Path, settings: GraphSettings, frames: Sequence,
+                      workers: int | None = None) -> FeaturePrefetch:
+    """Start computing the missing features of ``frames`` in worker processes and return at once.
+
+    For a caller with other work first (``localize``: the backbone): the features are ready
+    (``wait()``) by the time the graph cache is prepared, which then only matches.
+    """
+    return FeaturePrefetch(GraphCache(cache_dir, settings), list(frames), workers)
 
 
 def select_pairs(
@@ -247,45 +433,21 @@ class GraphCache:
         return self.pair_path(a, b).exists()
 
     # features -------------------------------------------------------------
-    def _compute_features(self, frame) -> None:
-        s = self.settings
-        t0 = time.perf_counter()
-        gray, scale = load_gray(frame.image, s.long_side)
-        kp = extract(gray, s.features, s.max_keypoints)
-        glob = global_descriptor(gray)
-        sec = time.perf_counter() - t0
-        write_atomic_npz(
-            self.feature_path(frame.name),
-            xy=kp.xy,
-            desc=kp.desc,
-            size=np.array(kp.size, np.int64),
-            scale=np.array(scale, np.float64),
-            response=kp.response,
-            glob=glob,
-            seconds=np.float64(sec),
-            name=np.array(frame.name),
-        )
-
-    def _load_features(self, name: str) -> np.lib.npyio.NpzFile:
+    def _checked_feature_path(self, name: str) -> Path:
         path = self.feature_path(name)
         if not path.exists():
             raise TransCampError(f"{path}: no cached features for frame {name!r} (run `transcamp prepare`)")
-        return np.load(path)
+        return path
+
+    def _load_features(self, name: str) -> np.lib.npyio.NpzFile:
+        return np.load(self._checked_feature_path(name))
 
     def keypoints(self, name: str) -> Keypoints:
         """Cached keypoints of a frame (kept in a small in-memory LRU)."""
         if name in self._kp:
             self._kp.move_to_end(name)
             return self._kp[name]
-        with self._load_features(name) as z:
-            kp = Keypoints(
-                z["xy"],
-                z["desc"],
-                tuple(int(v) for v in z["size"]),
-                tuple(float(v) for v in z["scale"]),
-                self.settings.features,
-                z["response"],
-            )
+        kp = read_keypoints(self._checked_feature_path(name), self.settings.features)
         self._kp[name] = kp
         while len(self._kp) > self._kp_memo:
             self._kp.popitem(last=False)
@@ -306,27 +468,15 @@ class GraphCache:
         return np.stack(out) if out else np.zeros((0, GLOBAL_SIZE * GLOBAL_SIZE), np.float32)
 
     # matches --------------------------------------------------------------
-    def _compute_pair(self, fa, fb) -> None:
-        s = self.settings
+    def _pair_job(self, fa, fb) -> tuple:
+        """A pool job of frames ``fa``, ``fb`` (canonical order): feature files, intrinsics, names."""
         a, b = (fa, fb) if fa.name <= fb.name else (fb, fa)
-        kp_a, kp_b = self.keypoints(a.name), self.keypoints(b.name)
-        use_k = s.use_intrinsics and a.K is not None and b.K is not None
-        t0 = time.perf_counter()
-        m = match_pair(kp_a, kp_b, K_i=a.K if use_k else None, K_j=b.K if use_k else None, **s.match_kwargs())
-        sec = time.perf_counter() - t0
-        rel = np.zeros(0, np.float32) if m.rel_init is None else m.rel_init
-        write_atomic_npz(
-            self.pair_path(a.name, b.name),
-            idx=m.idx,
-            xy_i=m.xy_i,
-            xy_j=m.xy_j,
-            num_inliers=np.int64(m.num_inliers),
-            num_matches=np.int64(m.num_matches),
-            score=np.float64(m.score),
-            rel_init=rel,
-            seconds=np.float64(sec),
-            names=np.array([a.name, b.name]),
-        )
+        return (str(self._checked_feature_path(a.name).absolute()), str(self._checked_feature_path(b.name).absolute()),
+                a.K, b.K, a.name, b.name)
+
+    def _compute_pair(self, fa, fb) -> dict[str, np.ndarray]:
+        a, b = (fa, fb) if fa.name <= fb.name else (fb, fa)
+        return pair_arrays(self.settings, self.keypoints(a.name), self.keypoints(b.name), a.K, b.K, a.name, b.name)
 
     def _read_pair(self, a: str, b: str) -> tuple[PairMatch, float] | None:
         path = self.pair_path(a, b)
@@ -364,11 +514,13 @@ class GraphCache:
         pairs: Sequence[tuple[str, str]],
         progress: bool = True,
         callback: Callable[[str, str], None] | None = None,
+        workers: int | None = None,
     ) -> dict:
         """Compute what is missing: features of ``frames``, then the matches of ``pairs``.
 
         ``callback(kind, key)`` runs after each item is written (``kind`` is "features" or "pair").
-        Returns counts of computed and reused items.
+        ``workers``: processes (None: ``$TRANSCAMP_WORKERS``, else the usable cores; 1: serial);
+        the cache written is the same either way. Returns counts of computed and reused items.
         """
 
         by_name = {f.name: f for f in frames}
@@ -377,27 +529,43 @@ class GraphCache:
             for n in p:
                 if n not in by_name:
                     raise TransCampError(f"prepare: pair {p} names a frame that is not in the frame list")
+        todo_p = [p for p in pairs if not self.has_pair(*p)]
+        n_workers = resolve_workers(workers)
+        pool = worker_pool(n_workers) if max(len(todo_f), len(todo_p)) > 1 else None
         with tqdm(total=len(todo_f), desc="features", unit="img", disable=not progress or not todo_f,
                   file=sys.stderr) as bar:
-            for f in todo_f:
-                self._compute_features(f)
+            if pool is None:
+                results = (feature_arrays(self.settings, f.image, f.name) for f in todo_f)
+            else:
+                results = pool.imap(_features_task, [(self.settings, str(Path(f.image).absolute()), f.name)
+                                                     for f in todo_f])
+            for f, arrays in zip(todo_f, results):
+                write_atomic_npz(self.feature_path(f.name), **arrays)
                 bar.update()
                 if callback:
                     callback("features", f.name)
-        todo_p = [p for p in pairs if not self.has_pair(*p)]
         with tqdm(total=len(todo_p), desc="matches", unit="pair", disable=not progress or not todo_p,
                   file=sys.stderr) as bar:
-            for a, b in todo_p:
-                self._compute_pair(by_name[a], by_name[b])
-                self._pairs.pop(canonical(a, b), None)
-                bar.update()
-                if callback:
-                    callback("pair", f"{a}|{b}")
+            if pool is None:
+                chunks = ([self._compute_pair(by_name[a], by_name[b])] for a, b in todo_p)
+            else:
+                jobs = [self._pair_job(by_name[a], by_name[b]) for a, b in todo_p]
+                size = max(1, min(PAIR_CHUNK, len(jobs) // (2 * n_workers)))
+                chunks = pool.imap(_pairs_task, [(self.settings, jobs[i:i + size]) for i in range(0, len(jobs), size)])
+            done = iter(todo_p)
+            for chunk in chunks:
+                for arrays, (a, b) in zip(chunk, done):
+                    write_atomic_npz(self.pair_path(a, b), **arrays)
+                    self._pairs.pop(canonical(a, b), None)
+                    bar.update()
+                    if callback:
+                        callback("pair", f"{a}|{b}")
         self.last_run = {
             "features_computed": len(todo_f),
             "features_reused": len(frames) - len(todo_f),
             "pairs_computed": len(todo_p),
             "pairs_reused": len(pairs) - len(todo_p),
+            "workers": n_workers if pool is not None else 1,
         }
         return self.last_run
 

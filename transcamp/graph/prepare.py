@@ -50,7 +50,8 @@ def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dic
     """
     return prepare_frames(frames, graph_cache_dir(frames, cache_root), graph_settings(graph_cfg),
                           pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg),
-                          r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs)
+                          r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs,
+                          workers=graph_cfg.get("workers"))
 
 
 def prepare_frames(
@@ -63,27 +64,29 @@ def prepare_frames(
     progress: bool = True,
     callback: Callable[[str, str], None] | None = None,
     selected: Sequence[tuple[str, str]] | None = None,
+    workers: int | None = None,
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
     Resumable (existing results are reused); writes ``stats.json`` next to the matches and
     ``current.json`` in ``cache_dir``. The returned cache has
     ``pairs`` (selected) and ``summary`` (statistics) attributes. ``selected`` replaces the
-    pair selection with an explicit list of frame-name pairs.
+    pair selection with an explicit list of frame-name pairs. ``workers``: processes for features
+    and matching (see :meth:`GraphCache.prepare`).
     """
     frames = list(frames)
     if not frames:
         raise TransCampError("prepare: no frames to prepare")
     settings = settings or GraphSettings()
     cache = GraphCache(cache_dir, settings)
-    cache.prepare(frames, [], progress=progress, callback=callback)
+    cache.prepare(frames, [], progress=progress, callback=callback, workers=workers)
     if selected is None:
         need_glob = pairs == "retrieval" or (pairs == "temporal" and r > 0)
         desc = cache.global_descriptors([f.name for f in frames]) if need_glob else None
         selected = select_pairs(frames, pairs, k, r, desc)
     selected = list(selected)
     feat_run = cache.last_run
-    cache.prepare(frames, selected, progress=progress, callback=callback)
+    cache.prepare(frames, selected, progress=progress, callback=callback, workers=workers)
     cache.last_run["features_computed"] = feat_run["features_computed"]
     cache.last_run["features_reused"] = feat_run["features_reused"]
     cache.last_run.update(pairs_mode=pairs, k=k, r=r)

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import List, Tuple
 
 import torch
-import torchvision
 from torch import nn
 
 from ..config import FREEZE_MODES
@@ -125,6 +124,8 @@ class Backbone(nn.Module):
 
 
 def _torchvision_resnet(name: str, weights: str) -> nn.Module:
+    import torchvision  # here, not at the top: importing it costs ~2.5 s of every command's start-up
+
     ctor = getattr(torchvision.models, name)
     net = ctor(weights=None)
     if weights == "imagenet":

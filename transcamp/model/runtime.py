@@ -1,0 +1,252 @@
+"""Frozen-backbone inference on the CPU through the fastest installed runtime.
+
+The frozen backbone is the largest cost of ``prepare``-side embeddings, ``localize``, ``eval``
+and ``bench speed``. On the CPU, ONNX Runtime and OpenVINO run the same EfficientNet-Lite0
+three to four times faster than PyTorch (docs/usage.md, "Speed"), so the backbone is exported
+once to ONNX and run there; PyTorch stays the fallback and the runtime on CUDA (AMP there).
+
+* ``backbone.runtime`` / ``$TRANSCAMP_RUNTIME``: ``auto`` (ONNX Runtime, else OpenVINO, else
+  PyTorch: the order measured fastest; random weights stay in PyTorch), ``torch``,
+  ``onnxruntime`` or ``openvino`` (an error when that package is missing).
+* The export (uint8 RGB images ``[B,H,W,3]`` in, the backbone's normalisation folded in, pooled
+  features out; dynamic batch, height and width) is cached in
+  ``CACHE/backbones/<backbone>-<weights id>-v<EXPORT_VERSION>.onnx`` (``CACHE`` =
+  ``$TRANSCAMP_CACHE`` or ``~/.cache/transcamp``), keyed by the backbone and a hash of its
+  weights file, written atomically and checked against PyTorch once when written.
+* Features agree with PyTorch's to ``ATOL`` (absolute, on features of magnitude ~1-10; measured
+  about 1e-5): caches filled by either runtime are interchangeable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..config import BACKBONE_RUNTIMES, cache_root
+from ..errors import TransCampError
+from ..hardware import resolve_count
+from ..io import write_atomic_bytes, write_atomic_json
+from .backbones import BACKBONES, lite0_weights_path
+
+RUNTIMES = BACKBONE_RUNTIMES
+AUTO_ORDER = ("onnxruntime", "openvino")  # fastest first, start-up included (docs/usage.md, "Speed")
+PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino"}
+ENV_RUNTIME = "TRANSCAMP_RUNTIME"
+ENV_THREADS = "TRANSCAMP_BACKBONE_THREADS"
+ATOL = 1e-4
+EXPORT_VERSION = 2
+OPSET = 17
+
+
+def installed(runtime: str) -> bool:
+    """Whether ``runtime`` can run an export here (its package and ``onnx`` for the export)."""
+    if runtime == "torch":
+        return True
+    return all(importlib.util.find_spec(p) is not None for p in (PACKAGES[runtime], "onnx"))
+
+
+def requested_runtime(requested: str | None = None) -> str:
+    """``requested``, else ``$TRANSCAMP_RUNTIME``, else ``auto``."""
+    return requested or os.environ.get(ENV_RUNTIME) or "auto"
+
+
+def resolve_runtime(requested: str | None, device: torch.device | str = "cpu", weights: str = "imagenet") -> str:
+    """The runtime that runs the backbone (see :func:`requested_runtime`): the fastest installed for ``auto``."""
+    requested = requested_runtime(requested)
+    if requested not in RUNTIMES:
+        raise TransCampError(f"backbone.runtime: unknown runtime {requested!r} (choose from {', '.join(RUNTIMES)})")
+    if torch.device(device).type != "cpu" or requested == "torch":
+        return "torch"
+    if requested == "auto":
+        if str(weights) == "random":
+            return "torch"
+        return next((r for r in AUTO_ORDER if installed(r)), "torch")
+    if not installed(requested):
+        raise TransCampError(f"backbone.runtime={requested}: the package {PACKAGES[requested]} (and onnx, for the "
+                             f"export) is not installed: pip install {PACKAGES[requested]} onnx, or use "
+                             "backbone.runtime=auto")
+    return requested
+
+
+def resolve_threads(threads: int | None = None) -> int:
+    """Backbone threads: ``threads``, else ``$TRANSCAMP_BACKBONE_THREADS``, else the usable cores."""
+    return resolve_count(threads, ENV_THREADS, "backbone.threads")
+
+
+def _file_sha(path: Path) -> str:
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
+
+def weights_id(name: str, weights: str) -> str | None:
+    """A name of the backbone's weights that changes with them; None for random weights (not cached)."""
+    weights = str(weights)
+    if name not in BACKBONES:
+        raise TransCampError(f"unknown backbone {name!r}: choose one of {', '.join(BACKBONES)}")
+    if weights == "random":
+        return None
+    if weights == "imagenet":
+        if name == "efficientnet_lite0":
+            return f"imagenet-{_file_sha(lite0_weights_path())}"
+        import torchvision  # only for ResNets: importing it costs ~2.5 s of start-up
+
+        url = torchvision.models.get_model_weights(name).IMAGENET1K_V1.url
+        return "imagenet-" + Path(url).stem.replace(".", "_")
+    path = Path(weights)
+    if not path.is_file():
+        raise TransCampError(f"backbone weights file {path} does not exist")
+    return f"file-{_file_sha(path)}"
+
+
+def export_dir() -> Path:
+    """Folder of the cached backbone exports (shared by every run and dataset)."""
+    return cache_root({}) / "backbones"
+
+
+class PooledBackbone(nn.Module):
+    """``images uint8 [B,H,W,3] -> pooled [B,C]``: the backbone's normalisation, then the backbone.
+
+    The same float32 arithmetic as ``preprocess.ImageNormalizer`` (``(x / 255 - mean) / std``).
+    """
+
+    def __init__(self, backbone: nn.Module):
+        super().__init__()
+        self.backbone = backbone
+        self.register_buffer("mean", torch.tensor(np.asarray(backbone.mean, np.float64), dtype=torch.float32)
+                             .reshape(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(np.asarray(backbone.std, np.float64), dtype=torch.float32)
+                             .reshape(1, 3, 1, 1))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 3, 1, 2).float() / 255.0
+        return self.backbone((x - self.mean) / self.std)[0]
+
+
+def export_onnx_bytes(backbone: nn.Module) -> bytes:
+    """The backbone as ONNX: uint8 images ``[B,H,W,3]`` -> pooled ``[B,C]`` (dynamic B, H, W)."""
+    net = PooledBackbone(backbone).eval()
+    buf = io.BytesIO()
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(net, torch.zeros(1, 64, 96, 3, dtype=torch.uint8), buf, input_names=["images"],
+                              output_names=["pooled"], dynamic_axes={"images": {0: "B", 1: "H", 2: "W"},
+                                                                     "pooled": {0: "B"}},
+                              opset_version=OPSET, dynamo=False, do_constant_folding=True)
+    except Exception as exc:  # noqa: BLE001 - reported, the caller falls back to PyTorch
+        raise TransCampError(f"backbone export to ONNX failed: {type(exc).__name__}: {exc}") from exc
+    return buf.getvalue()
+
+
+class RuntimeBackbone:
+    """An exported backbone in ONNX Runtime or OpenVINO: ``uint8 [B,H,W,3] -> float32 [B,C]``.
+
+    No reference cycles: the runtime's thread pool is released as soon as the object is dropped
+    (a pool left to the garbage collector could be collected in a forked child, which then waits
+    for threads that only exist in its parent).
+    """
+
+    def __init__(self, runtime: str, model: bytes | str | Path, threads: int = 1):
+        self.runtime, self.threads = runtime, int(threads)
+        data = model if isinstance(model, bytes) else Path(model).read_bytes()
+        self._session = self._request = None
+        if runtime == "onnxruntime":
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = self.threads
+            so.inter_op_num_threads = 1
+            so.log_severity_level = 3
+            # no busy-waiting between operators: the cores are shared with the feature workers
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            self._session = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+        elif runtime == "openvino":
+            import openvino as ov
+
+            core = ov.Core()
+            compiled = core.compile_model(core.read_model(data), "CPU",
+                                          {"INFERENCE_NUM_THREADS": self.threads, "PERFORMANCE_HINT": "LATENCY"})
+            self._request = compiled.create_infer_request()
+        else:
+            raise TransCampError(f"backbone.runtime: {runtime!r} runs no ONNX export (onnxruntime or openvino)")
+
+    def __call__(self, images: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(images, dtype=np.uint8)
+        if self._session is not None:
+            return self._session.run(None, {"images": x})[0]
+        return np.array(self._request.infer({0: x})[0], dtype=np.float32, copy=True)
+
+
+def check_images(seed: int = 0, size: tuple[int, int] = (96, 128)) -> np.ndarray:
+    """A deterministic test batch ``uint8 [2,H,W,3]`` (smooth random images)."""
+    g = torch.Generator().manual_seed(seed)
+    small = torch.rand(2, 3, size[0] // 8, size[1] // 8, generator=g)
+    big = nn.functional.interpolate(small, size=size, mode="bilinear", align_corners=False)
+    return (big * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
+
+
+def max_difference(run: RuntimeBackbone, backbone: nn.Module) -> float:
+    """Largest absolute difference of ``run``'s pooled features from PyTorch's on :func:`check_images`."""
+    x = check_images()
+    with torch.inference_mode():
+        ref = PooledBackbone(backbone).eval()(torch.from_numpy(x)).numpy()
+    return float(np.abs(run(x) - ref).max())
+
+
+def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable[[], nn.Module],
+                          threads: int = 1, folder: str | Path | None = None) -> RuntimeBackbone:
+    """The backbone ``name``/``weights`` in ``runtime``, from the export cache in ``folder``.
+
+    ``build()`` gives the PyTorch backbone; it is only called when the export is missing (it is
+    then written and checked against PyTorch to ``ATOL``). Random weights are exported in memory.
+    """
+    wid = weights_id(name, weights)
+    path = None if wid is None else Path(folder or export_dir()) / f"{name}-{wid}-v{EXPORT_VERSION}.onnx"
+    if path is not None and path.is_file():
+        try:
+            return RuntimeBackbone(runtime, path, threads)
+        except Exception as exc:  # noqa: BLE001 - an unreadable cached export is made again
+            warnings.warn(f"{path}: cached backbone export unusable ({type(exc).__name__}: {exc}); exporting again",
+                          stacklevel=2)
+    backbone = build()
+    data = export_onnx_bytes(backbone)
+    run = RuntimeBackbone(runtime, data, threads)
+    diff = max_difference(run, backbone)
+    if not diff <= ATOL:
+        raise TransCampError(f"backbone {name} in {runtime}: features differ from PyTorch's by {diff:.3g} "
+                             f"(> {ATOL:g}); use backbone.runtime=torch")
+    if path is not None:
+        try:
+            write_atomic_bytes(path, data)
+            write_atomic_json(path.with_suffix(".json"), {
+                "backbone": name, "weights": str(weights), "weights_id": wid, "opset": OPSET,
+                "torch": torch.__version__, "checked_with": runtime, "max_abs_difference": diff, "atol": ATOL})
+        except OSError as exc:
+            warnings.warn(f"{path}: cannot cache the backbone export ({exc}); it is made again next time",
+                          stacklevel=2)
+    return run
+
+
+def describe(runtime: str, threads: int) -> str:
+    """``onnxruntime 1.x (2 threads)`` for logs and benchmark reports."""
+    version = "" if runtime == "torch" else f" {_version(runtime)}"
+    return f"{runtime}{version} ({threads} thread{'s' if threads != 1 else ''})"
+
+
+def _version(runtime: str) -> str:
+    try:
+        return str(__import__(PACKAGES[runtime]).__version__)
+    except Exception:  # noqa: BLE001
+        return "?"

@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint test-slow bench-speed bench-accuracy bench-graph clean-venv
+.PHONY: demo test lint test-slow bench-speed bench-accuracy bench-graph bench-scale gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -15,17 +15,25 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/transcamp demo --out runs/demo
 
+# one pytest-xdist worker per core: 235-241 s on the 2-core machine against 363 s in one process
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check transcamp tests
+	$(VENV)/bin/ruff check transcamp tests scripts
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
 bench-speed: $(STAMP)
 	$(VENV)/bin/transcamp bench speed --out runs/bench/speed.json
+
+bench-scale: $(STAMP)
+	$(VENV)/bin/transcamp bench scale --frames 1000,2000,4000 --out runs/bench/scale
+
+# on a machine with a CUDA GPU (docs/usage.md, "GPU check"): one JSON, under 5 minutes
+gpu-check: $(STAMP)
+	$(PY) scripts/gpu_check.py --out runs/gpu_check.json
 
 bench-graph: $(STAMP)
 	$(VENV)/bin/transcamp bench graph --out runs/bench/graph.json

@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "localize": ("transcamp.localize", "predict poses of new images or a video"),
     "export": ("transcamp.export", "export a trained model to TorchScript or ONNX"),
     "demo": ("transcamp.demo", "the whole pipeline on the synthetic scene"),
-    "bench": ("transcamp.bench", "benchmarks: speed, graph, accuracy"),
+    "bench": ("transcamp.bench", "benchmarks: speed, graph, accuracy, scale"),
 }
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from transcamp.config import DEFAULTS, parse_override
 from transcamp.errors import TransCampError
 
 
@@ -27,3 +28,25 @@ def default_shared_data() -> Path:
         if (cand / "fox").exists() or (cand / "kitti_seq1").exists():
             return cand.resolve()
     return Path.cwd() / ".." / "shared" / "data"
+
+
+def add_refine_arguments(parser, help_text: str) -> None:
+    """``--refine`` and ``--refine-set KEY=VALUE`` (eval and localize)."""
+    parser.add_argument("--refine", action="store_true", help=help_text)
+    parser.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one refine setting of the run for this command (implies --refine; "
+                             "repeatable), e.g. --refine-set views=8 --refine-set window=false")
+
+
+def refine_request(args) -> bool | dict:
+    """What ``--refine`` / ``--refine-set`` ask for: False, True, or the overriding settings."""
+    if not args.refine_set:
+        return bool(args.refine)
+    known = DEFAULTS["refine"]
+    out = {}
+    for text in args.refine_set:
+        parts, value = parse_override(text[len("refine."):] if text.startswith("refine.") else text)
+        if len(parts) != 1 or parts[0] not in known:
+            raise TransCampError(f"--refine-set {text!r}: unknown refine setting (known: {', '.join(sorted(known))})")
+        out[parts[0]] = value
+    return out

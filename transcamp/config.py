@@ -105,6 +105,7 @@ DEFAULTS: dict[str, Any] = {
         "amp_dtype": "bfloat16",
         "device": "auto",
         "threads": 1,               # PyTorch threads of the network (training, eval, localize); null: PyTorch's
+        "loader_workers": None,     # processes building training batches (null: 1 when fine-tuning on >= 2 cores)
     },
     # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
     # pixel thresholds are in feature-image pixels (graph.long_side)
@@ -124,6 +125,7 @@ DEFAULTS: dict[str, Any] = {
         "max_shift_extent": 0.25,   # ... default: this share of the training cameras' extent (diagonal)
         "max_rotation_deg": 45.0,   # ... and its rotation at most this far from the prior
         "window": True,             # joint refinement of each prediction window
+        "neighbour_views": True,    # in a window, retry a rejected frame from views around a localized neighbour
         "window_adjust": "rescued", # frames the window adjustment moves: rescued, all or none
         "window_min_inliers": 15,   # 2D-3D inliers (own + via neighbours) to rescue a frame in its window
         "window_iterations": 5,     # Levenberg-Marquardt iterations of the window adjustment
@@ -387,6 +389,9 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
     for section, key in (("train", "threads"), ("backbone", "threads"), ("graph", "workers")):
         if cfg[section][key] is not None:
             number(f"{section}.{key}", cfg[section][key], positive=True, integer=True)
+    if cfg["train"]["loader_workers"] is not None:
+        number("train.loader_workers", cfg["train"]["loader_workers"], integer=True)
+        need(cfg["train"]["loader_workers"] >= 0, "train.loader_workers", "must be >= 0")
     need(cfg["backbone"]["runtime"] in BACKBONE_RUNTIMES, "backbone.runtime",
          f"unknown runtime {cfg['backbone']['runtime']!r} (one of {', '.join(BACKBONE_RUNTIMES)})")
     ref = cfg["refine"]
@@ -402,7 +407,7 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
     need(0 <= ref["min_inlier_ratio"] <= 1, "refine.min_inlier_ratio", "must be in [0, 1]")
     if ref["max_shift"] is not None:
         number("refine.max_shift", ref["max_shift"], positive=True)
-    for key in ("window", "verify"):
+    for key in ("window", "verify", "neighbour_views"):
         need(isinstance(ref[key], bool), f"refine.{key}", f"expected true or false, got {ref[key]!r}")
     need(ref["window_adjust"] in ("rescued", "all", "none"), "refine.window_adjust",
          f"expected rescued, all or none, got {ref['window_adjust']!r}")

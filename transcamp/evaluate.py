@@ -35,6 +35,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from transcamp.cliargs import add_refine_arguments, refine_request
 from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
@@ -309,9 +310,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-window", type=int, default=None, metavar="K",
                         help="window drawn in graph.png (default: the one with the most edges)")
     parser.add_argument("--no-graph-plot", action="store_true", help="do not write graph.png")
-    parser.add_argument("--refine", action="store_true",
-                        help="refine the poses geometrically against a map of the training views (needs intrinsics; "
-                             "see docs/refine.md): predictions.txt refined, predictions_raw.txt raw, refine.csv")
+    add_refine_arguments(parser, "refine the poses geometrically against a map of the training views (needs "
+                                 "intrinsics; see docs/refine.md): predictions.txt refined, predictions_raw.txt raw, "
+                                 "refine.csv")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -319,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate_run(args.run, args.split, args.out, args.device, args.cache,
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
-                          skip=args.skip, refine=args.refine)
+                          skip=args.skip, refine=refine_request(args))
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import platform
 from pathlib import Path
@@ -27,6 +29,26 @@ def resolve_device(requested: str = "auto", local_rank: int | None = None) -> to
         return torch.device(requested)
     except RuntimeError as exc:
         raise TransCampError(f"--device {requested!r}: not a device (cpu, cuda or cuda:N)") from exc
+
+
+@contextlib.contextmanager
+def fork_guard():
+    """Fork worker processes inside this block safely.
+
+    A forked child must never tear down a thread pool of its parent's (it would wait for threads
+    that do not exist in the child): OpenCV's pool cannot even be resized there, so the block runs
+    with OpenCV single-threaded (restored after); garbage (e.g. a dropped runtime session) is
+    collected first, and what is left is frozen so that no child's collector frees it.
+    """
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        cv2.setNumThreads(threads)
 
 
 def usable_cores() -> int:

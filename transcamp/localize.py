@@ -35,15 +35,16 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from transcamp.cliargs import add_refine_arguments, refine_request
 from transcamp.data import embed
 from transcamp.datasets import Frame
 from transcamp.errors import TransCampError
-from transcamp.graph.cache import canonical, prefetch_features
+from transcamp.graph.cache import prefetch_features
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
 from transcamp.io import check_output_file
 from transcamp.posefile import write_poses
-from transcamp.predict import inference_windows, predict_frames
+from transcamp.predict import inference_windows, predict_frames, window_pairs
 from transcamp.refine import format_report
 from transcamp.refine.runs import check_refine, refine_run_predictions, training_frames
 from transcamp.runs import load_run
@@ -192,12 +193,6 @@ def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndar
     return frames
 
 
-def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
-    """The frame pairs inside the windows: the only pairs prediction reads, hence the only ones matched."""
-    pairs = {canonical(frames[a].name, frames[b].name) for w in windows for a in w for b in w if a != b}
-    return sorted(pairs)
-
-
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
@@ -314,9 +309,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", type=Path, default=None,
                         help="3x3 camera matrix of the images as stored (text); enables essential-matrix checks")
     parser.add_argument("--decoder", default="auto", choices=("auto", "pyav", "opencv"), help="video decoder")
-    parser.add_argument("--refine", action="store_true",
-                        help="refine the poses geometrically against a map of the run's training views (needs "
-                             "--intrinsics; writes OUT_raw.txt and OUT_refine.csv too)")
+    add_refine_arguments(parser, "refine the poses geometrically against a map of the run's training views (needs "
+                                 "--intrinsics; writes OUT_raw.txt and OUT_refine.csv too)")
     parser.add_argument("--cache", type=Path, default=None, help="keep features/matches here (default: temporary)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -325,7 +319,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
                       args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
-                      refine=args.refine)
+                      refine=refine_request(args))
     if result.refine is not None:
         print(f"transcamp localize: {format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())

@@ -374,4 +374,17 @@ def axis_angle_to_quat(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     return torch.cat((torch.cos(half), torch.sin(half) * axis), dim=-1)
 
 
+def perturb_poses(q: np.ndarray, t: np.ndarray, t_sigma: float, deg: float,
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``q [M,4]``, ``t [M,3]`` moved by Gaussian noise of ``t_sigma`` per axis and rotated by
+    exactly ``deg`` degrees about random axes (a stand-in for a regressor's prior; numpy float64)."""
+    g = torch.Generator().manual_seed(int(seed))
+    q = torch.as_tensor(np.asarray(q, np.float64))
+    t = torch.as_tensor(np.asarray(t, np.float64))
+    noise = torch.randn(t.shape, generator=g, dtype=torch.float64) * float(t_sigma)
+    axis = torch.randn(t.shape, generator=g, dtype=torch.float64)
+    dq = axis_angle_to_quat(axis, torch.full(t.shape[:1], math.radians(deg), dtype=torch.float64))
+    return quat_canonical(quat_multiply_tensor(q, dq)).numpy(), (t + noise).numpy()
+
+
 DEG = 180.0 / math.pi

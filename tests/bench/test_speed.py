@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from transcamp.bench import speed
+from transcamp.bench import refine_speed, speed
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
 from transcamp.model import runtime as rt
@@ -29,7 +29,8 @@ def test_tiny_speed_run_writes_json(tmp_path, capsys):
     speed.configure_parser(parser)
     out = tmp_path / "speed.json"
     args = parser.parse_args(["--windows", "2", "--repeats", "1", "--out", str(out), "--threads", "1",
-                              "--max-keypoints", "256", "--localize-frames", "0", "--backbone-threads", "1"])
+                              "--max-keypoints", "256", "--localize-frames", "0", "--backbone-threads", "1",
+                              "--refine-capture", "none"])
     assert speed.run(args) == 0
     assert "end to end" in capsys.readouterr().out
     result = json.loads(out.read_text())
@@ -71,6 +72,24 @@ def test_localize_is_timed_as_a_whole_process(tmp_path):
                           "localize_fps": {"value": loc["sequential"]["fps"], "limit": 5, "met": False}},
               "localize": {**loc, "config": "synth", "image_size": [160, 120]}}
     assert "transcamp localize, 3 frames 160x120 (synth run), whole process: sequential" in speed.format_result(result)
+
+
+def test_refine_stage_is_timed_on_a_capture(tmp_path, synth_scene):
+    """The refine stage of bench speed: priors moved off the ground truth come back to it, timed per frame."""
+    spec = tmp_path / "small.yaml"
+    spec.write_text(f"name: small\nformat: 7scenes\nroot: {synth_scene}\nsplit: official\nconfig: synth\n"
+                    "overrides: [graph.max_keypoints=384, graph.long_side=240, graph.window=4]\n"
+                    "recall: {translation: 0.25, rotation_deg: 5.0}\nunits_per_metre: 1.0\n")
+    r = refine_speed.measure_refine(str(spec), tmp_path, tmp_path / "cache", repeats=1, frames=8, progress=False)
+    assert r["test_frames"] == 8 and len(r["ms_per_frame"]["runs"]) == 1 and r["ms_per_frame"]["median"] > 0
+    assert r["prior"]["median_error"]["rotation_deg"] == pytest.approx(5.0)
+    assert r["refined_share"] >= 0.75
+    assert r["refined_median_error"]["translation"] < 0.2 * r["prior"]["median_error"]["translation"]
+    assert set(r["target"]) >= {"value", "limit", "met"} and "refine on small" in refine_speed.format_refine(r)
+    missing = tmp_path / "missing.yaml"
+    missing.write_text(spec.read_text().replace(f"root: {synth_scene}", "root: nowhere"))
+    with pytest.raises(TransCampError, match="no folder .*nowhere.*--refine-capture none"):
+        refine_speed.measure_refine(str(missing), tmp_path, tmp_path / "cache")
 
 
 def test_bad_arguments():

@@ -9,6 +9,7 @@ import numpy as np
 
 from transcamp.config import load_config
 from transcamp.graph.cache import GraphCache
+from transcamp.poses import perturb_poses
 from transcamp.refine import SceneMap
 
 
@@ -32,14 +33,4 @@ def graph_config(root: Path) -> dict:
 
 def perturbed(frames, t_sigma: float, deg: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth poses of ``frames`` moved by about ``t_sigma`` and rotated by ``deg`` degrees."""
-    rng = np.random.default_rng(seed)
-    q = np.stack([f.q for f in frames]).astype(np.float64)
-    t = np.stack([f.t for f in frames]).astype(np.float64) + rng.normal(0, t_sigma, (len(frames), 3))
-    axis = rng.normal(size=(len(frames), 3))
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    half = np.radians(deg) / 2
-    dq = np.concatenate([np.full((len(frames), 1), np.cos(half)), np.sin(half) * axis], 1)
-    w1, v1 = q[:, :1], q[:, 1:]
-    w2, v2 = dq[:, :1], dq[:, 1:]
-    out = np.concatenate([w1 * w2 - (v1 * v2).sum(1, keepdims=True), w1 * v2 + w2 * v1 + np.cross(v1, v2)], 1)
-    return out * np.sign(out[:, :1]), t
+    return perturb_poses(np.stack([f.q for f in frames]), np.stack([f.t for f in frames]), t_sigma, deg, seed)

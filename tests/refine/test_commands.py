@@ -11,6 +11,7 @@ from helpers import tiny_overrides
 
 import transcamp.graph.prepare as prep
 from transcamp import cli
+from transcamp.cliargs import refine_request
 from transcamp.config import load_config
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
@@ -49,6 +50,19 @@ def test_eval_refine_keeps_raw_and_refined_poses(run_dir, tmp_path):
     np.testing.assert_allclose(res.t[prior], res.t_raw[prior], atol=0)  # rejected: the prior, unchanged
     header = (out / "per_frame.csv").read_text().splitlines()[0]
     assert header.endswith("raw_translation_error,raw_rotation_error_deg,refine_path")
+
+
+def test_eval_refine_set_overrides_the_runs_settings(run_dir, tmp_path):
+    out = tmp_path / "eval-set"
+    assert cli.main(["eval", "--run", str(run_dir), "--out", str(out), "--device", "cpu", "--no-graph-plot",
+                     "--quiet", "--refine-set", "window=false", "--refine-set", "refine.views=3"]) == 0
+    settings = json.loads((out / "metrics.json").read_text())["refine"]["settings"]
+    assert settings["window"] is False and settings["views"] == 3
+    assert {r["path"] for r in read_report(out / "refine.csv")} <= {"absolute", "prior"}
+    bad = argparse.Namespace(refine=False, refine_set=["viewz=3"])
+    with pytest.raises(TransCampError, match="--refine-set 'viewz=3': unknown refine setting"):
+        refine_request(bad)
+    assert refine_request(argparse.Namespace(refine=True, refine_set=[])) is True
 
 
 def test_localize_refine(run_dir, synth_scene, tmp_path, capsys):

@@ -128,6 +128,27 @@ def test_the_window_rescues_a_frame_that_fails_alone(synth_map, monkeypatch):
     assert (pose_errors(every[0], every[1], *_gt(test))[0] < 0.01).all()
 
 
+def test_a_frame_with_a_wrong_prior_is_localized_from_its_neighbours_views(synth_map):
+    """A prior turned 120 deg away points at no overlapping view: the retry from the views around a
+    localized window neighbour localizes the frame by its own PnP (path ``neighbour``)."""
+    test = synth_map.test[:8]
+    q0, t0 = perturbed(test, 0.1, 3.0, seed=3)
+    turn = np.array([np.cos(np.radians(60)), 0.0, np.sin(np.radians(60)), 0.0])  # 120 deg about the camera y axis
+    w1, v1, w2, v2 = q0[2, 0], q0[2, 1:], turn[0], turn[1:]
+    q0[2] = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    windows = tiling(test, 4)
+    off = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache,
+                             RefineSettings(neighbour_views=False, window=False), windows)[2]
+    assert off.results[2].path == "prior"
+    q1, t1, report = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache, RefineSettings(),
+                                        windows)
+    res = report.results[2]
+    assert res.path == "neighbour" and res.inliers >= 30 and "views " in res.reason
+    te, re_deg = pose_errors(q1, t1, *_gt(test))
+    assert te[2] < 0.01 and re_deg[2] < 0.5
+    assert report.summary()["paths"]["neighbour"] == 1 and report.refined[2]
+
+
 def test_overlapping_windows_refine_each_frame_once():
     assert owners([[0, 1, 2], [1, 2, 3], [5]], 6) == [0, 0, 0, 1, -1, 2]
 

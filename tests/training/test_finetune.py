@@ -15,6 +15,7 @@ from transcamp.model import build_backbone, build_model
 from transcamp.predict import predict_frames
 from transcamp.preprocess import FrameImages
 from transcamp.runs import load_run
+from transcamp.training.loader import loader_workers
 from transcamp.training.loop import train
 from transcamp.training.optim import build_optimizer, build_scheduler, param_groups
 
@@ -46,6 +47,19 @@ def _changed(model, prefix: str) -> bool:
     names = [n for n in own if n.startswith(prefix)]
     assert names, prefix
     return any(not torch.equal(own[n].detach(), ref[n]) for n in names)
+
+
+def test_loader_workers_build_the_same_batches(runs, tmp_path):
+    """Batches built ahead in a DataLoader worker train exactly the weights built in-process do."""
+    synth_scene, cache, result, _ = runs
+    assert loader_workers(load_config("synth", ["data.root=x"]), fine_tuned=False) == 0
+    ahead = train(_cfg(synth_scene, cache, "partial", "train.loader_workers=1"), tmp_path / "w1", progress=False)
+    here = train(_cfg(synth_scene, cache, "partial", "train.loader_workers=0"), tmp_path / "w0", progress=False)
+    ref = here.model.state_dict()
+    for key, value in ahead.model.state_dict().items():
+        assert torch.equal(value, ref[key]), key
+    for key, value in result["partial"].model.state_dict().items():  # the default (1 worker on 2 cores)
+        assert torch.equal(value, ref[key]), key
 
 
 def test_partial_trains_only_the_last_stage(runs):

@@ -12,6 +12,7 @@ KINDS = {
     "speed": ("transcamp.bench.speed", "inference frames/s and peak memory per variant and window size"),
     "graph": ("transcamp.bench.graph", "cost of feature extraction and matching on real images"),
     "accuracy": ("transcamp.bench.accuracy", "every variant trained and evaluated on the real captures"),
+    "scale": ("transcamp.bench.scale", "time, memory and cache size per stage at 1k-4k frames, and their growth"),
 }
 
 

@@ -49,7 +49,9 @@ REFINE_SUFFIX = "+refine"  # VARIANT+refine: the same run, evaluated with `trans
 BENCH_VARIANTS = VARIANTS + tuple(v + REFINE_SUFFIX for v in VARIANTS)
 FAILURE_RULE = ("a frame a method does not localize counts as an infinite error (as hloc counts it); every "
                 "variant here gives every frame a pose")
-IGNORED_KEYS = (("train", "device"), ("cache", "dir"))
+# settings that change where or how fast a run computes, not what it computes
+IGNORED_KEYS = (("train", "device"), ("cache", "dir"), ("train", "threads"), ("graph", "workers"),
+                ("backbone", "runtime"), ("backbone", "threads"))
 IGNORED_SECTIONS = ("refine",)  # settings that do not change what training computes
 STATS = (
     "median_translation_error",
@@ -109,6 +111,11 @@ def _plain(cfg: dict) -> dict:
     return cfg
 
 
+def _plain_refine(cfg: dict) -> dict:
+    """The refine settings a record was evaluated with (a refine evaluation is redone when they change)."""
+    return json.loads(json.dumps(cfg.get("refine") or {}, sort_keys=True, default=str))
+
+
 def _differences(a, b, prefix: str = "") -> list[str]:
     """Dotted keys whose values differ; keys only one side has (a newer default) are not compared."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -153,7 +160,9 @@ def bench_run(
         stored = {**json.loads((run_dir / "bench.json").read_text()), "summary": {"recall": {}}}  # trained already
     if stored is not None:
         _check_same(stored["config"], cfg, run_dir)
-        if stored.get("test_skip") == test_skip and all(t.key in stored["summary"]["recall"] for t in thresholds):
+        same_refine = not refine or _plain_refine(stored["config"]) == _plain_refine(cfg)
+        if stored.get("test_skip") == test_skip and same_refine and all(
+                t.key in stored["summary"]["recall"] for t in thresholds):
             return stored, True
         train_seconds, step, resume = stored["train_seconds"], stored["step"], stored["resumed"]
     else:

@@ -16,6 +16,9 @@ For every window size ``N`` one window of ``N`` synthetic frames (rendered at ``
 * ``end_to_end`` – features + matching + backbone + TransCamP network, per frame (the sum of
   the stage medians; peak memory the largest of the stages').
 
+``refine`` (``--refine-capture SPEC``, default ``fox`` under ``--data``; ``none`` skips it) times
+the geometric refinement per query frame on a real capture (``bench.refine_speed``).
+
 ``localize`` (``--localize-frames M``, 0 skips it) measures ``transcamp localize`` as a whole
 process, from images on disk to the poses file: ``M`` frames rendered at ``--size``, a run of the
 packaged ``--localize-config`` (untrained: speed does not depend on the weights), a fresh cache,
@@ -53,7 +56,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from transcamp.cliargs import parse_size
+from transcamp.bench.refine_speed import format_refine, measure_refine
+from transcamp.cliargs import default_shared_data, parse_size
 from transcamp.config import DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
@@ -318,11 +322,14 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
           features: str = "sift", max_keypoints: int = 1024, threads: int | None = None, profile: bool = True,
           progress: bool = True, runtime: str | None = None, backbone_threads: int | None = None,
           localize_frames: int = 0, localize_repeats: int = 3, localize_config: str = "synth",
-          localize_modes=LOCALIZE_MODES) -> dict:
+          localize_modes=LOCALIZE_MODES, refine_capture: str | None = None, data: Path | None = None,
+          refine_frames: int | None = None) -> dict:
     """Measure every stage at every window size (and ``transcamp localize``); returns the JSON-ready result.
 
     ``threads``: PyTorch's threads for the networks (None: PyTorch's default); the backbone runs
     with ``backbone_threads`` (None: the usable cores) in ``runtime`` (None: auto).
+    ``refine_capture``: also time the refine stage on that capture under ``data``
+    (``bench.refine_speed``; at most ``refine_frames`` test frames).
     """
 
     if not windows or any(n < 1 for n in windows):
@@ -410,6 +417,10 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
             result["targets"]["localize_fps"] = {
                 "value": fps, "limit": FPS_TARGET, "met": bool(fps >= FPS_TARGET),
                 "definition": "transcamp localize as a whole process (median over repeats, the slower mode), frames/s"}
+        if refine_capture:
+            result["refine"] = measure_refine(refine_capture, data or default_shared_data(), Path(tmp) / "cache",
+                                              repeats, refine_frames, progress=progress)
+            result["targets"]["refine_ms_per_frame"] = result["refine"]["target"]
     return result
 
 
@@ -448,6 +459,8 @@ def format_result(result: dict) -> str:
         t = result["targets"]["localize_fps"]
         lines.append(f"target: localize {t['value']:.2f} frames/s (target {t['limit']:g}: "
                      f"{'met' if t['met'] else 'MISSED'})")
+    if "refine" in result:
+        lines.append(format_refine(result["refine"]))
     if "profile" in result:
         lines.append(f"profile of one window (N={result['profile']['window']}), top own time:")
         for e in result["profile"]["top_own_time"][:8]:
@@ -485,6 +498,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="packaged config of the (untrained) run localize uses (default synth; kitti for "
                              "KITTI-size images)")
     parser.add_argument("--localize-modes", default="sequential,unordered", help="localize modes to time")
+    parser.add_argument("--refine-capture", default="fox", metavar="SPEC",
+                        help="time the refine stage on this capture (packaged spec name or file; default fox; "
+                             "none: skip)")
+    parser.add_argument("--refine-frames", type=int, default=0, metavar="Q",
+                        help="refine at most Q test frames of the capture (default: all)")
+    parser.add_argument("--data", type=Path, default=None, help="folder holding the captures (default ../shared/data)")
     parser.add_argument("--size", default="341x256", help="image size WxH (default 341x256, the paper's)")
     parser.add_argument("--backbone", default="efficientnet_lite0", help="backbone (default efficientnet_lite0)")
     parser.add_argument("--features", default="sift", choices=("sift", "orb"))
@@ -502,7 +521,9 @@ def run(args: argparse.Namespace) -> int:
                    args.backbone, model_cfg=model_cfg, features=args.features, max_keypoints=args.max_keypoints,
                    threads=args.threads or None, profile=not args.no_profile, runtime=args.runtime,
                    backbone_threads=args.backbone_threads or None, localize_frames=args.localize_frames,
-                   localize_repeats=args.localize_repeats, localize_config=args.localize_config, localize_modes=modes)
+                   localize_repeats=args.localize_repeats, localize_config=args.localize_config, localize_modes=modes,
+                   refine_capture=None if args.refine_capture in ("", "none") else args.refine_capture,
+                   data=args.data, refine_frames=args.refine_frames or None)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(json_safe(result), indent=2) + "\n")

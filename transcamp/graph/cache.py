@@ -20,7 +20,6 @@ from __future__ import annotations
 import atexit
 import ctypes
 import dataclasses
-import gc
 import hashlib
 import json
 import multiprocessing as mp
@@ -44,7 +43,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.viewgraph import ViewGraph, build_graph
-from transcamp.hardware import resolve_count
+from transcamp.hardware import fork_guard, resolve_count
 from transcamp.io import write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
@@ -267,19 +266,8 @@ def worker_pool(workers: int):
     if _POOL and _POOL[0][0] == workers:
         return _POOL[0][1]
     close_pool()
-    # A forked child must never tear down a thread pool of its parent's (it would wait for threads
-    # that do not exist in the child): OpenCV's cannot even be resized there, so fork with OpenCV
-    # single-threaded and restore the parent's after; garbage (e.g. a dropped runtime session) is
-    # collected here, and what is left is frozen so that no child's collector frees it.
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    gc.collect()
-    gc.freeze()
-    try:
+    with fork_guard():
         pool = mp.get_context("fork").Pool(workers, initializer=_init_worker)
-    finally:
-        gc.unfreeze()
-        cv2.setNumThreads(threads)
     _POOL.append((workers, pool))
     return pool
 

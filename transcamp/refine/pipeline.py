@@ -4,8 +4,9 @@
 call. Every frame is refined alone (``absolute``), then each window jointly (``window``) when
 ``settings.window`` and windows are given. A frame's ``path`` in the report says where its pose
 comes from: ``absolute`` (its own PnP), ``window`` (its PnP pose adjusted with its window),
-``rescued`` (rejected alone, posed through its window's neighbours) or ``prior`` (every estimate
-rejected: the prediction is returned unchanged, bit for bit).
+``neighbour`` (rejected from its own prior; its own PnP succeeded from the training views around a
+localized window neighbour), ``rescued`` (posed through its window's neighbours' matches) or
+``prior`` (every estimate rejected: the prediction is returned unchanged, bit for bit).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from transcamp.refine.map import SceneMap
 from transcamp.refine.settings import RefineSettings
 from transcamp.refine.window import refine_window
 
-PATHS = ("absolute", "window", "rescued", "prior")
+PATHS = ("absolute", "window", "neighbour", "rescued", "prior")
 REPORT_COLUMNS = ("name", "path", "reason", "matches", "inliers", "inlier_ratio", "window_inliers", "shift",
                   "rotation_deg", "views", "ms", "cpu_ms")
 
@@ -94,7 +95,8 @@ def format_report(summary: dict) -> str:
     p = summary["paths"]
     ms = summary["ms_per_frame"]
     return (f"refine: {100 * summary['refined_share']:.0f}% of {summary['frames']} frames refined "
-            f"(absolute {p['absolute']}, window-adjusted {p['window']}, rescued by their window {p['rescued']}, "
+            f"(absolute {p['absolute']}, window-adjusted {p['window']}, from its neighbours' views "
+            f"{p.get('neighbour', 0)}, rescued by their window {p['rescued']}, "
             f"kept the prior {p['prior']}); median inliers {summary['inliers_median']}; "
             f"{'-' if ms is None else f'{ms:.0f}'} ms per frame ({summary['cpu_ms_per_frame'] or 0:.0f} ms CPU)")
 
@@ -157,7 +159,7 @@ def refine_predictions(frames: Sequence, q: np.ndarray, t: np.ndarray, smap: Sce
                 continue
             t0, c0 = time.perf_counter(), time.thread_time()
             refine_window([queries[i] for i in w], [results[i] for i in w], smap, match, settings, bound,
-                          own=[own[i] == w_id for i in w])
+                          own=[own[i] == w_id for i in w], match_kwargs=kw)
             owned = max(sum(own[i] == w_id for i in w), 1)
             wall, cpu = 1000 * (time.perf_counter() - t0) / owned, 1000 * (time.thread_time() - c0) / owned
             for i in w:

@@ -37,6 +37,7 @@ class RefineSettings:
     max_shift_extent: float = _D["max_shift_extent"]
     max_rotation_deg: float = _D["max_rotation_deg"]
     window: bool = _D["window"]
+    neighbour_views: bool = _D["neighbour_views"]
     window_adjust: str = _D["window_adjust"]
     window_min_inliers: int = _D["window_min_inliers"]
     window_iterations: int = _D["window_iterations"]

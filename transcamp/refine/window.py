@@ -1,7 +1,15 @@
 """Window-level consistency: the frames of one prediction window refined together.
 
-Two steps over the frames of a window, after the per-frame stage (``absolute``):
+Three steps over the frames of a window, after the per-frame stage (``absolute``):
 
+0. *Neighbour views* (``neighbour_views``): a frame rejected from its own prior (too few inliers
+   because the prior pointed at training views that do not overlap it, or an estimate beyond the
+   shift bound of a prior that far off) is tried again with the training views chosen around its
+   localized window neighbours' poses instead: at its place on the line through the two nearest
+   (in window order), then around each of them; a frame localized this way lends its pose to the
+   rest. The same per-frame criteria apply, with that stand-in as the prior
+   (poses verified by tens to hundreds of PnP inliers, closer than the regressed one). Path
+   ``neighbour``.
 1. *Rescue*: a frame whose own estimate was rejected borrows from its localized neighbours
    (the *anchors*). Its keypoints matched (view graph, 2D-2D) to an anchor's inlier keypoints
    inherit the anchor's map points, and the 2D-2D matches themselves constrain it through the
@@ -26,13 +34,22 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from transcamp.refine.absolute import FrameResult, Query, acceptance, pose_of, pose_to_poselib, poselib_module
+from transcamp.refine.absolute import (
+    FrameResult,
+    Query,
+    acceptance,
+    pose_of,
+    pose_to_poselib,
+    poselib_module,
+    refine_frame,
+)
 from transcamp.refine.cameras import View, camera_dict, rotation_angle_deg
 from transcamp.refine.map import SceneMap
 from transcamp.refine.settings import RefineSettings
 
 EPS = 1e-6
-POSED = ("absolute", "window", "rescued")
+POSED = ("absolute", "window", "neighbour", "rescued")
+NEIGHBOUR_TRIES = 2
 MAX_OBS, MAX_PAIR = 200, 150  # residuals per frame and per pair in the adjustment (evenly subsampled)
 
 
@@ -256,14 +273,53 @@ def _rescue(j: int, queries: Sequence[Query], results: list[FrameResult], anchor
     res.rotation_deg = rotation_angle_deg(est.R, q.prior.R)
 
 
+def _neighbour_priors(j: int, results: list[FrameResult], anchors: list[int]) -> list[tuple[str, np.ndarray,
+                                                                                          np.ndarray]]:
+    """Stand-in priors of frame ``j`` from its localized window neighbours: with two, the pose at
+    ``j``'s place on the line through the two nearest (window positions: between them, or beyond
+    at a window's end; centres linear, rotations normalised-linear), then each of them."""
+    near = sorted(anchors, key=lambda i: (abs(i - j), i))[:NEIGHBOUR_TRIES]
+    out = []
+    if len(near) == 2:
+        (ia, a), (ib, b) = sorted((i, results[i]) for i in near)
+        w = (j - ia) / (ib - ia)
+        qb = b.q if float(a.q @ b.q) >= 0 else -b.q
+        q = (1 - w) * a.q + w * qb
+        if np.linalg.norm(q) > 1e-6:
+            q = q / np.linalg.norm(q)
+            out.append((f"on the line through {a.name} and {b.name}", q * (1.0 if q[0] >= 0 else -1.0),
+                        (1 - w) * a.t + w * b.t))
+    return out + [(f"around {results[i].name}", results[i].q, results[i].t) for i in near]
+
+
+def _from_neighbour(j: int, queries: Sequence[Query], results: list[FrameResult], anchors: list[int],
+                    smap: SceneMap, settings: RefineSettings, match_kwargs: dict, bound: float) -> bool:
+    """Per-frame PnP of rejected frame ``j`` from the views its neighbours' poses point at; updates
+    ``results[j]`` and says whether it succeeded."""
+    q, res = queries[j], results[j]
+    for label, q_n, t_n in _neighbour_priors(j, results, anchors):
+        r = refine_frame(Query(q.name, q.kp, q.K_image, q_n, t_n), smap, settings, match_kwargs, bound)
+        if r.path != "absolute":
+            continue
+        res.path, res.reason = "neighbour", f"{res.reason}; views {label}"
+        res.q, res.t, res.corr, res.inlier_mask, res.estimate = r.q, r.t, r.corr, r.inlier_mask, r.estimate
+        res.matches, res.inliers, res.inlier_ratio, res.views = r.matches, r.inliers, r.inlier_ratio, r.views
+        res.shift = float(np.linalg.norm(res.t - q.t))
+        res.rotation_deg = rotation_angle_deg(r.estimate.R, q.prior.R)
+        return True
+    return False
+
+
 def refine_window(queries: Sequence[Query], results: list[FrameResult], smap: SceneMap,
                   match: Callable[[str, str], np.ndarray | None], settings: RefineSettings, bound: float,
-                  own: Sequence[bool] | None = None) -> None:
-    """Rescue and jointly adjust the frames of one window in place (see the module doc).
+                  own: Sequence[bool] | None = None, match_kwargs: dict | None = None) -> None:
+    """Retry, rescue and jointly adjust the frames of one window in place (see the module doc).
 
     ``match(a, b)`` gives the verified keypoint matches ``[M,2]`` of query frames ``a``, ``b``
     (from the view graph), None when the pair was never matched. Only frames with ``own[k]``
     (default all) are changed; the others (frames of overlapping windows) only lend their poses.
+    ``match_kwargs``: the query-to-view matching settings of the per-frame stage (needed for the
+    neighbour-views retry, skipped without them).
     """
     n = len(queries)
     own = [True] * n if own is None else list(own)
@@ -277,8 +333,18 @@ def refine_window(queries: Sequence[Query], results: list[FrameResult], smap: Sc
     anchors = [k for k in range(n) if results[k].path in POSED]
     if not anchors:
         return
-    for j in range(n):
-        if own[j] and results[j].path == "prior" and results[j].reason not in ("empty map", "no keypoints"):
+    retry = [j for j in range(n) if own[j] and results[j].path == "prior"
+             and results[j].reason not in ("empty map", "no keypoints")]
+    if settings.neighbour_views and match_kwargs is not None:
+        pending, changed = list(retry), True
+        while pending and changed:  # a frame localized this way lends its pose to the next
+            changed = False
+            for j in list(pending):
+                if _from_neighbour(j, queries, results, anchors, smap, settings, match_kwargs, bound):
+                    pending.remove(j)
+                    anchors, changed = [k for k in range(n) if results[k].path in POSED], True
+    for j in retry:
+        if results[j].path == "prior":
             _rescue(j, queries, results, anchors, matches, smap, settings, bound)
     posed = [k for k in range(n) if results[k].path in POSED]
     obs = []

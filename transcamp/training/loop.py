@@ -32,7 +32,6 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from transcamp.batch import batch_from_items
 from transcamp.config import CONFIG_DIR, VARIANTS, cache_root, load_config, needs_graph
 from transcamp.data import Part, load_parts
 from transcamp.errors import TransCampError
@@ -44,6 +43,7 @@ from transcamp.model.retrieval import RetrievalLocalizer
 from transcamp.predict import predict_frames
 from transcamp.runs import load_checkpoint, read_weights_file, save_checkpoint, write_run_files
 from transcamp.training.distributed import Dist, init_distributed
+from transcamp.training.loader import loader_workers, training_batches
 from transcamp.training.logs import MetricsLog
 from transcamp.training.optim import build_loss, build_optimizer, build_scheduler, param_groups
 from transcamp.training.sampler import WindowSampler
@@ -212,19 +212,20 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
             "variant": variant, "model": model.state_dict(), "model_config": mc,
             "feature_dim": feature_dim, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "scaler": scaler.state_dict() if scaler.is_enabled() else None, "step": step,
-            "sampler": sampler.state_dict(), "rng": rng_state(), "config": cfg,
+            "sampler": trained_state, "rng": rng_state(), "config": cfg,
             "normalizers": [p.normalizer.to_dict() for p in parts], "labels": [p.label for p in parts]})
         log.flush()
 
     last_eval: dict = {}
+    trained_state = sampler.state_dict()  # the sampler after the last batch trained on (batches are built ahead)
+    batches = training_batches(parts, sampler, loader_workers(cfg, any(p.images is not None for p in parts)))
     start = time.perf_counter()
     bar = tqdm(total=stop_at, initial=step, desc=f"train {variant}", unit="step", disable=not show)
     model.train()
     stopped = False
     with _StopFlag() as stop:
         while step < stop_at:
-            items = sampler.next_batch()
-            batch, names = batch_from_items(parts, items)
+            batch, names, trained_state = next(batches)
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
             ctx = torch.autocast(device.type, dtype=amp_dtype) if amp else nullcontext()
             with ctx:
@@ -243,7 +244,7 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
             step += 1
             bar.update()
             if step % int(cfg["train"]["log_every"]) == 0 or step == stop_at:
-                row = {"step": step, "epoch": sampler.epoch, "lr": lr, "loss": float(total.detach()),
+                row = {"step": step, "epoch": trained_state["epoch"], "lr": lr, "loss": float(total.detach()),
                        **{k: float(v.detach()) for k, v in terms.items()},
                        "seconds": time.perf_counter() - start}
                 log.add(row)
@@ -259,6 +260,7 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
                 stopped = True
                 break
     bar.close()
+    batches.close()
     checkpoint()
     log.close()
     seconds = time.perf_counter() - start

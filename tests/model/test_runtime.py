@@ -88,6 +88,8 @@ def test_runtime_choice(monkeypatch):
     assert rt.resolve_runtime("auto") == rt.AUTO_ORDER[0]
     monkeypatch.setenv(rt.ENV_RUNTIME, "torch")
     assert rt.resolve_runtime(None) == "torch"
+    assert rt.resolve_runtime("auto") == "torch"  # the config's default gives way to the variable
+    assert rt.resolve_runtime("onnxruntime") == "onnxruntime"  # a runtime named in the config does not
     installed.update(onnxruntime=False, openvino=False)
     monkeypatch.delenv(rt.ENV_RUNTIME)
     assert rt.resolve_runtime("auto") == "torch"  # nothing installed: PyTorch

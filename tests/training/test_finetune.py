@@ -53,12 +53,14 @@ def test_loader_workers_build_the_same_batches(runs, tmp_path):
     """Batches built ahead in a DataLoader worker train exactly the weights built in-process do."""
     synth_scene, cache, result, _ = runs
     assert loader_workers(load_config("synth", ["data.root=x"]), fine_tuned=False) == 0
-    ahead = train(_cfg(synth_scene, cache, "partial", "train.loader_workers=1"), tmp_path / "w1", progress=False)
+    cfg = _cfg(synth_scene, cache, "partial")
+    if loader_workers(cfg, fine_tuned=True) == 1:  # the module's run already used one worker
+        ahead = result["partial"]
+    else:
+        ahead = train(_cfg(synth_scene, cache, "partial", "train.loader_workers=1"), tmp_path / "w1", progress=False)
     here = train(_cfg(synth_scene, cache, "partial", "train.loader_workers=0"), tmp_path / "w0", progress=False)
     ref = here.model.state_dict()
     for key, value in ahead.model.state_dict().items():
-        assert torch.equal(value, ref[key]), key
-    for key, value in result["partial"].model.state_dict().items():  # the default (1 worker on 2 cores)
         assert torch.equal(value, ref[key]), key
 
 

@@ -13,11 +13,13 @@ with its peak memory:
   steps (reading the caches back, and the end-of-training evaluation on the test split);
 * ``eval`` – ``transcamp eval`` of the run on the test split.
 
-Written per ``N``: seconds, peak resident-set growth of this process (MB; sampled) per stage,
-the peak RSS of the worker processes (``RUSAGE_CHILDREN``, over the whole run), and bytes of cache
-per frame (embeddings, features, matches). Then, per stage, a least-squares line
+Written per ``N``: wall seconds and CPU seconds (this process and its workers), peak
+resident-set growth of this process (MB; sampled) per stage, the peak RSS of the worker processes
+(``RUSAGE_CHILDREN``, over the whole run), and bytes of cache per frame (embeddings, features,
+matches). Then, per stage, a least-squares line
 ``seconds = a + b N`` with its R², and the growth exponent ``log(t_max / t_min) / log(N_max /
-N_min)`` (1 = linear; above :data:`SUPERLINEAR` is flagged), and projections for a 7-Scenes scene
+N_min)`` (1 = linear; a CPU-time exponent above :data:`SUPERLINEAR` is flagged: CPU time hardly
+depends on other jobs sharing the machine, wall time does), and projections for a 7-Scenes scene
 and for RobotCar LOOP from those lines. Resumable: each ``N`` is written to ``OUT/scale-N.json``
 when done and reused when the settings match.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import shutil
 import sys
@@ -85,6 +88,24 @@ class PeakRSS:
         return False
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and all its children so far: ended children (``RUSAGE_CHILDREN``)
+    plus the live ones (worker pools: ``/proc``). A difference of two readings is a stage's CPU
+    time, which unlike wall time barely depends on what else the machine runs."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    ended = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = own.ru_utime + own.ru_stime + ended.ru_utime + ended.ru_stime
+    me, hz = os.getpid(), os.sysconf("SC_CLK_TCK")
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == me:
+            total += (int(fields[11]) + int(fields[12])) / hz
+    return total
+
+
 def folder_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file()) if Path(folder).is_dir() else 0
 
@@ -126,11 +147,12 @@ def run_one(n: int, folder: Path, size: tuple[int, int], sequence_length: int, o
     def stage(name: str, fn) -> None:
         say(f"{name} ...")
         with PeakRSS() as mem:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), cpu_seconds()
             fn()
-            seconds = time.perf_counter() - t
-        out["stages"][name] = {"seconds": seconds, "ms_per_frame": 1000 * seconds / n,
-                               "peak_rss_delta_mb": round(mem.mb, 1)}
+            seconds, cpu = time.perf_counter() - t, cpu_seconds() - c
+        out["stages"][name] = {"seconds": seconds, "ms_per_frame": 1000 * seconds / n, "cpu_seconds": cpu,
+                               "cpu_ms_per_frame": 1000 * cpu / n, "peak_rss_delta_mb": round(mem.mb, 1),
+                               "load_average_after": os.getloadavg()[0]}
 
     stage("embeddings", lambda: embed(frames, cache, cfg["backbone"], torch.device("cpu"), progress=False))
     graph_cache = GraphCache(graph_cache_dir(frames, cache), graph_settings(cfg["graph"]))
@@ -168,17 +190,19 @@ def fit(ns: list[int], seconds: list[float]) -> dict:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Per-stage fits and the projections (seconds at the frame counts of :data:`PROJECTIONS`)."""
+    """Per-stage fits of wall and CPU time, and projections from the wall-time lines (seconds at
+    the frame counts of :data:`PROJECTIONS`). Growth is judged on CPU time (robust to other jobs)."""
     rows = sorted(rows, key=lambda r: r["frames"])
     ns = [r["frames"] for r in rows]
     fits = {s: fit(ns, [r["stages"][s]["seconds"] for r in rows]) for s in STAGES}
+    cpu_fits = {s: fit(ns, [r["stages"][s]["cpu_seconds"] for r in rows]) for s in STAGES}
     proj = {}
     for label, frames in PROJECTIONS.items():
         per = {s: max(0.0, f["intercept_seconds"] + f["seconds_per_frame"] * frames) for s, f in fits.items()}
         proj[label] = {"frames": frames, "seconds": per, "total_seconds": sum(per.values()),
                        "total_hours": sum(per.values()) / 3600}
-    return {"fits": fits, "projections": proj,
-            "superlinear_stages": [s for s, f in fits.items() if f["superlinear"]]}
+    return {"fits": fits, "cpu_fits": cpu_fits, "projections": proj,
+            "superlinear_stages": [s for s, f in cpu_fits.items() if f["superlinear"]]}
 
 
 def bench(frames: list[int], out: Path, size: tuple[int, int] = (341, 256), sequence_length: int = 200,
@@ -186,7 +210,7 @@ def bench(frames: list[int], out: Path, size: tuple[int, int] = (341, 256), sequ
     """Run (or reuse) every frame count and write ``OUT/scale.json``; returns it."""
     overrides = list(overrides or [])
     settings = {"size": list(size), "sequence_length": sequence_length, "overrides": overrides,
-                "base_overrides": list(BASE_OVERRIDES)}
+                "base_overrides": list(BASE_OVERRIDES), "version": 2}
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for n in frames:
@@ -221,12 +245,13 @@ def format_result(result: dict) -> str:
         lines.append(f"{r['frames']:>6}" + "".join(
             f"{r['stages'][s]['seconds']:>12.1f} ({r['stages'][s]['ms_per_frame']:>6.1f})" for s in STAGES)
             + f"{r['cache_bytes_per_frame']['total']:>16.0f}")
-    lines.append("fit seconds = a + b N: " + "; ".join(
-        f"{s} b={1000 * f['seconds_per_frame']:.1f} ms/frame R2={f['r2']:.3f} exponent="
-        + (f"{f['growth_exponent']:.2f}" if f["growth_exponent"] is not None else "-") for s, f in
-        result["fits"].items()))
+    for kind in ("fits", "cpu_fits"):
+        lines.append(f"{'wall' if kind == 'fits' else 'CPU'} seconds = a + b N: " + "; ".join(
+            f"{s} b={1000 * f['seconds_per_frame']:.1f} ms/frame R2={f['r2']:.3f} exponent="
+            + (f"{f['growth_exponent']:.2f}" if f["growth_exponent"] is not None else "-") for s, f in
+            result[kind].items()))
     bad = result["superlinear_stages"]
-    lines.append(f"super-linear stages (exponent > {SUPERLINEAR}): {', '.join(bad) if bad else 'none'}")
+    lines.append(f"super-linear stages (CPU-time exponent > {SUPERLINEAR}): {', '.join(bad) if bad else 'none'}")
     for label, p in result["projections"].items():
         lines.append(f"projection {label} ({p['frames']} frames, one epoch): {p['total_hours']:.2f} h")
     return "\n".join(lines)

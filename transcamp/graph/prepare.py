@@ -42,16 +42,17 @@ def graph_cache_dir(frames: Sequence, cache_root: str | Path) -> Path:
 
 
 def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dict, progress: bool = True,
-                        pairs: Sequence[tuple[str, str]] | None = None) -> GraphCache:
+                        pairs: Sequence[tuple[str, str]] | None = None, summary: bool = True) -> GraphCache:
     """Features and matches of ``frames`` (one split) in the dataset's graph cache -> :class:`GraphCache`.
 
     Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` unless ``pairs`` names
-    exactly the pairs to match (``localize``: only those its windows use).
+    exactly the pairs to match (``localize``: only those its windows use). ``summary=False``
+    skips the statistics (they read every feature and match file back: ~1 s per 100 frames).
     """
     return prepare_frames(frames, graph_cache_dir(frames, cache_root), graph_settings(graph_cfg),
                           pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg),
                           r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs,
-                          workers=graph_cfg.get("workers"))
+                          workers=graph_cfg.get("workers"), summary=summary)
 
 
 def prepare_frames(
@@ -65,6 +66,7 @@ def prepare_frames(
     callback: Callable[[str, str], None] | None = None,
     selected: Sequence[tuple[str, str]] | None = None,
     workers: int | None = None,
+    summary: bool = True,
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
@@ -91,8 +93,9 @@ def prepare_frames(
     cache.last_run["features_reused"] = feat_run["features_reused"]
     cache.last_run.update(pairs_mode=pairs, k=k, r=r)
     cache.pairs = selected
-    cache.summary = cache.stats(frames, selected)
-    write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True)
+    cache.summary = cache.stats(frames, selected) if summary else {}
+    if summary:
+        write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True)
     write_atomic_json(cache.root / "current.json", {"settings": settings.to_dict()}, sort_keys=True)
     return cache
 

@@ -55,8 +55,11 @@ def installed(runtime: str) -> bool:
 
 
 def requested_runtime(requested: str | None = None) -> str:
-    """``requested``, else ``$TRANSCAMP_RUNTIME``, else ``auto``."""
-    return requested or os.environ.get(ENV_RUNTIME) or "auto"
+    """``requested``, else ``$TRANSCAMP_RUNTIME``, else ``auto``; ``auto`` (the config's default)
+    also gives way to ``$TRANSCAMP_RUNTIME``, so that the variable works for every command."""
+    if requested and requested != "auto":
+        return requested
+    return os.environ.get(ENV_RUNTIME) or "auto"
 
 
 def resolve_runtime(requested: str | None, device: torch.device | str = "cpu", weights: str = "imagenet") -> str:

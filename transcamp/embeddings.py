@@ -34,8 +34,14 @@ from tqdm import tqdm
 from transcamp.errors import TransCampError
 from transcamp.io import write_atomic_torch
 from transcamp.model import build_backbone
-from transcamp.model.runtime import load_runtime_backbone, requested_runtime, resolve_runtime, resolve_threads
-from transcamp.preprocess import ImageNormalizer, augmented_copy, load_image
+from transcamp.model.runtime import (
+    PooledBackbone,
+    load_runtime_backbone,
+    requested_runtime,
+    resolve_runtime,
+    resolve_threads,
+)
+from transcamp.preprocess import augmented_copy, load_image
 
 _SHARD_RE = re.compile(r"^shard-(\d+)\.pt$")
 
@@ -84,19 +90,8 @@ class FeatureStore:
         return torch.stack([self.features[n] for n in names])
 
 
-def _pool(out) -> torch.Tensor:
-    """Backbone output -> [B,C]: dicts/tuples unwrapped, feature maps global-average pooled."""
-    if isinstance(out, dict):
-        out = out.get("pooled", out.get("features", next(iter(out.values()))))
-    if isinstance(out, (tuple, list)):
-        out = out[0]
-    if out.dim() == 4:
-        out = out.mean(dim=(2, 3))
-    return out.flatten(1)
-
-
 class BackboneEncoder:
-    """A frozen backbone and its image normaliser: images -> pooled features [B,C].
+    """A frozen backbone with its image normalisation: uint8 images -> pooled features [B,C].
 
     ``runtime``: ``auto`` (default; see ``transcamp.model.runtime``), ``torch``, ``onnxruntime`` or
     ``openvino``; ``threads``: CPU threads of the backbone (None: ``$TRANSCAMP_BACKBONE_THREADS``,
@@ -110,7 +105,6 @@ class BackboneEncoder:
         self.name, self.weights, self.short_side = name, weights, int(short_side)
         self.device = torch.device(device)
         self.threads = resolve_threads(threads)
-        self.normalizer = ImageNormalizer.for_backbone(name)
         self.net = self.session = None
         self.runtime = resolve_runtime(runtime, self.device, str(weights))
         if self.runtime != "torch":
@@ -122,8 +116,8 @@ class BackboneEncoder:
                     raise
                 warnings.warn(f"backbone {name}: {exc}; running it in PyTorch", stacklevel=2)
                 self.runtime = "torch"
-        if self.runtime == "torch":
-            self.net = self._torch_backbone()
+        if self.runtime == "torch":  # the module the export is made from: the same normalisation
+            self.net = PooledBackbone(self._torch_backbone()).to(self.device).eval()
             if self.device.type == "cpu":
                 self.net = self.net.to(memory_format=torch.channels_last)
 
@@ -133,25 +127,18 @@ class BackboneEncoder:
             p.requires_grad_(False)
         return net
 
-    def batch(self, images: Sequence[np.ndarray]) -> torch.Tensor:
-        """uint8 HxWx3 images (same size) -> normalised ``[B,3,H,W]`` float32 (as ``ImageNormalizer``)."""
-        x = torch.from_numpy(np.ascontiguousarray(np.stack(images))).permute(0, 3, 1, 2).float() / 255.0
-        mean = torch.tensor(self.normalizer.mean, dtype=torch.float32)[:, None, None]
-        std = torch.tensor(self.normalizer.std, dtype=torch.float32)[:, None, None]
-        return (x - mean) / std
-
     @torch.inference_mode()
     def encode(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """uint8 HxWx3 images (same size) -> [B,C] float32 features on the CPU."""
+        x = np.ascontiguousarray(np.stack(images))
         if self.session is not None:  # the export normalises the uint8 images itself
-            return torch.from_numpy(self.session(np.stack(images)))
-        batch = self.batch(images)
+            return torch.from_numpy(self.session(x))
+        x = torch.from_numpy(x)  # [B,H,W,3]: PooledBackbone's NCHW view of it is channels_last
         if self.device.type == "cuda":
             with torch.autocast("cuda", dtype=torch.float16):
-                out = self.net(batch.to(self.device).contiguous(memory_format=torch.channels_last))
-            return _pool(out).float().cpu()
+                return self.net(x.to(self.device)).float().cpu()
         with torch_threads(self.threads):
-            return _pool(self.net(batch.contiguous(memory_format=torch.channels_last))).float().clone()
+            return self.net(x).float().clone()
 
 
 @contextlib.contextmanager

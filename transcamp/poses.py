@@ -387,4 +387,18 @@ def perturb_poses(q: np.ndarray, t: np.ndarray, t_sigma: float, deg: float,
     return quat_canonical(quat_multiply_tensor(q, dq)).numpy(), (t + noise).numpy()
 
 
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of unit quaternions ``[N, 4]`` (shortest arc) at ``alpha [N]``:
+    0 gives ``q0``, 1 gives ``q1``; outside [0, 1] it extrapolates along the same arc."""
+    dot = np.sum(q0 * q1, -1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)
+    dot = np.abs(dot).clip(max=1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-8
+    sin = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / sin)
+    w1 = np.where(small, alpha, np.sin(alpha * theta) / sin)
+    return quat_normalize(w0[:, None] * q0 + w1[:, None] * q1)
+
+
 DEG = 180.0 / math.pi

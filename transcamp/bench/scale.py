@@ -33,13 +33,13 @@ import os
 import resource
 import shutil
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from transcamp.bench.speed import PeakMemory
 from transcamp.cliargs import parse_size
 from transcamp.config import load_config
 from transcamp.data import embed
@@ -59,33 +59,6 @@ SUPERLINEAR = 1.15
 # training frames of the datasets the projections are for (paper Sec. 4; 7-Scenes: 1k-7k per scene)
 PROJECTIONS = {"7scenes_scene_4k": 4000, "7scenes_largest_7k": 7000, "robotcar_loop_20k": 20000}
 BASE_OVERRIDES = ("backbone.augment_copies=0", "train.device=cpu")
-
-
-class PeakRSS:
-    """Peak resident-set growth of this process inside a block (sampled every 5 ms), in MB."""
-
-    @staticmethod
-    def _rss() -> int:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * resource.getpagesize()
-
-    def __enter__(self):
-        self._base = self._peak = self._rss()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def _sample(self) -> None:
-        while not self._stop.is_set():
-            self._peak = max(self._peak, self._rss())
-            self._stop.wait(0.005)
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.mb = (max(self._peak, self._rss()) - self._base) / 2**20
-        return False
 
 
 def cpu_seconds() -> float:
@@ -146,12 +119,12 @@ def run_one(n: int, folder: Path, size: tuple[int, int], sequence_length: int, o
 
     def stage(name: str, fn) -> None:
         say(f"{name} ...")
-        with PeakRSS() as mem:
+        with PeakMemory(torch.device("cpu"), python=False, interval=0.005) as mem:
             t, c = time.perf_counter(), cpu_seconds()
             fn()
             seconds, cpu = time.perf_counter() - t, cpu_seconds() - c
         out["stages"][name] = {"seconds": seconds, "ms_per_frame": 1000 * seconds / n, "cpu_seconds": cpu,
-                               "cpu_ms_per_frame": 1000 * cpu / n, "peak_rss_delta_mb": round(mem.mb, 1),
+                               "cpu_ms_per_frame": 1000 * cpu / n, "peak_rss_delta_mb": round(mem.rss_mb, 1),
                                "load_average_after": os.getloadavg()[0]}
 
     stage("embeddings", lambda: embed(frames, cache, cfg["backbone"], torch.device("cpu"), progress=False))

@@ -83,10 +83,15 @@ LOCALIZE_MODES = ("sequential", "unordered")
 
 
 class PeakMemory:
-    """Peak memory growth of a block: CUDA allocator, or sampled RSS and tracemalloc on CPU."""
+    """Peak memory growth of a block: CUDA allocator, or sampled RSS and tracemalloc on CPU.
 
-    def __init__(self, device):
+    ``python=False`` leaves tracemalloc off (it slows Python-heavy blocks such as training);
+    ``interval``: seconds between RSS samples.
+    """
+
+    def __init__(self, device, python: bool = True, interval: float = 0.001):
         self.device = device
+        self.python, self.interval = python, interval
         self.rss_mb = None
         self.py_mb = None
         self.cuda_mb = None
@@ -103,7 +108,7 @@ class PeakMemory:
     def _sample(self) -> None:
         while not self._stop.is_set():
             self._peak = max(self._peak, self._rss())
-            self._stop.wait(0.001)
+            self._stop.wait(self.interval)
 
     def __enter__(self):
         if self.device.type == "cuda":
@@ -114,12 +119,15 @@ class PeakMemory:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._sample, daemon=True)
         self._thread.start()
-        tracemalloc.start()
+        if self.python:
+            tracemalloc.start()
         return self
 
     def __exit__(self, *exc):
-        _, py_peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
+        py_peak = 0
+        if self.python:
+            _, py_peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
         self._stop.set()
         self._thread.join()
         self._peak = max(self._peak, self._rss())

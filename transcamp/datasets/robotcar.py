@@ -102,26 +102,13 @@ def read_ins(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return t, np.stack(vals)
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of unit quaternions ``[N, 4]`` (shortest arc), ``alpha [N]`` in [0, 1]."""
-    dot = np.sum(q0 * q1, -1)
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot).clip(max=1.0)
-    theta = np.arccos(dot)
-    small = theta < 1e-8
-    sin = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / sin)
-    w1 = np.where(small, alpha, np.sin(alpha * theta) / sin)
-    return poses.quat_normalize(w0[:, None] * q0 + w1[:, None] * q1)
-
-
 def interpolate_ins(ins_t: np.ndarray, ins_v: np.ndarray, times: np.ndarray):
     """Camera-to-world (q [M, 4], t [M, 3]) at ``times`` (all inside the INS range)."""
     i = np.clip(np.searchsorted(ins_t, times, side="right") - 1, 0, len(ins_t) - 2)
     alpha = ((times - ins_t[i]) / (ins_t[i + 1] - ins_t[i]).astype(np.float64))[:, None]
     pos = (1 - alpha) * ins_v[i, :3] + alpha * ins_v[i + 1, :3] - ORIGIN_NED
     q_vehicle = poses.matrix_to_quat(euler_to_matrix(ins_v[:, 3], ins_v[:, 4], ins_v[:, 5]))
-    q = slerp(q_vehicle[i], q_vehicle[i + 1], alpha[:, 0])
+    q = poses.quat_slerp(q_vehicle[i], q_vehicle[i + 1], alpha[:, 0])
     q_cam = poses.quat_canonical(poses.quat_multiply(q, poses.matrix_to_quat(R_VEHICLE_CAMERA)))
     return q_cam, pos
 

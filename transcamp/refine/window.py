@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from transcamp.poses import quat_canonical, quat_slerp
 from transcamp.refine.absolute import (
     FrameResult,
     Query,
@@ -277,18 +278,14 @@ def _neighbour_priors(j: int, results: list[FrameResult], anchors: list[int]) ->
                                                                                           np.ndarray]]:
     """Stand-in priors of frame ``j`` from its localized window neighbours: with two, the pose at
     ``j``'s place on the line through the two nearest (window positions: between them, or beyond
-    at a window's end; centres linear, rotations normalised-linear), then each of them."""
+    at a window's end; centres linear, rotations along the arc), then each of them."""
     near = sorted(anchors, key=lambda i: (abs(i - j), i))[:NEIGHBOUR_TRIES]
     out = []
     if len(near) == 2:
         (ia, a), (ib, b) = sorted((i, results[i]) for i in near)
         w = (j - ia) / (ib - ia)
-        qb = b.q if float(a.q @ b.q) >= 0 else -b.q
-        q = (1 - w) * a.q + w * qb
-        if np.linalg.norm(q) > 1e-6:
-            q = q / np.linalg.norm(q)
-            out.append((f"on the line through {a.name} and {b.name}", q * (1.0 if q[0] >= 0 else -1.0),
-                        (1 - w) * a.t + w * b.t))
+        q = np.asarray(quat_canonical(quat_slerp(a.q[None], b.q[None], np.array([w]))[0]), np.float64)
+        out.append((f"on the line through {a.name} and {b.name}", q, (1 - w) * a.t + w * b.t))
     return out + [(f"around {results[i].name}", results[i].q, results[i].t) for i in near]
 
 

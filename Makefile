@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/transcamp demo --out runs/demo
 
-# one pytest-xdist worker per core: 235-241 s on the 2-core machine against 363 s in one process
+# one pytest-xdist worker per core (README, "Tests", has the timings)
 test: lint
 	$(PY) -m pytest -q -n auto
 

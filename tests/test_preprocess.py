@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from transcamp.datasets import Frame
+from transcamp.embeddings import cache_key
 from transcamp.errors import TransCampError
-from transcamp.preprocess import ImageNormalizer, PhotometricAugment, PoseNormalizer, load_image
+from transcamp.preprocess import ImageNormalizer, PhotometricAugment, PoseNormalizer, augmented_copy, load_image
 
 
 def test_load_image_keeps_aspect(tmp_path, shared_data):
@@ -82,3 +83,17 @@ def test_photometric_augment_is_colour_only():
     grad = np.abs(np.diff(a.astype(float).mean(2), axis=1)).mean(0)
     assert np.abs(a[:, 20:].astype(int) - a[0, 20]).max() <= 1 and grad[19] >= grad[20:].max()
     assert np.array_equal(PhotometricAugment(0, 0, 0, 0)(img, np.random.default_rng(2)), img)
+
+
+def test_crop_augmentation_zooms_into_the_same_view():
+    img = np.zeros((60, 80, 3), np.uint8)
+    img[20:40, 30:50] = 200  # a bright square in the middle
+    plain = augmented_copy(img, "f", 1, seed=0)
+    cropped = augmented_copy(img, "f", 1, seed=0, crop=0.3)
+    assert cropped.shape == img.shape and np.array_equal(cropped, augmented_copy(img, "f", 1, seed=0, crop=0.3))
+    # the colour jitter is the one of the plain copy; the crop enlarges the square
+    assert np.array_equal(plain, augmented_copy(img, "f", 1, seed=0, crop=0.0))
+    assert (cropped > 100).sum() > (plain > 100).sum()
+    # crops get their own feature caches; crop 0 keeps the folders of earlier versions
+    assert cache_key("b", "imagenet", 256, 1, 0) == "b-imagenet-s256-aug1-seed0"
+    assert cache_key("b", "imagenet", 256, 1, 0, 0.1) == "b-imagenet-s256-aug1-seed0-crop0.1"

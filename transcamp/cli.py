@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("transcamp.synth", "render the built-in synthetic scene (7Scenes layout)"),
     "prepare": ("transcamp.graph.prepare", "extract features and matches for a split and cache them"),
     "train": ("transcamp.training.loop", "train a model (any variant) from a YAML config"),
+    "pretrain": ("transcamp.pretrain", "pretrain on many synthetic rooms (for train --init-from)"),
     "eval": ("transcamp.evaluate", "evaluate a trained run on a split"),
     "localize": ("transcamp.localize", "predict poses of new images or a video"),
     "export": ("transcamp.export", "export a trained model to TorchScript or ONNX"),

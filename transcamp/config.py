@@ -39,6 +39,7 @@ DEFAULTS: dict[str, Any] = {
         "split_every": None,
         "holdout_every": None,
         "test_sequences": None,
+        "holdout_sequences": None,  # validation: these training sequences are the "test" split
     },
     "cache": {"dir": None},
     "backbone": {
@@ -47,6 +48,7 @@ DEFAULTS: dict[str, Any] = {
         "short_side": 256,
         "batch_size": 16,
         "augment_copies": 0,
+        "augment_crop": 0.0,        # augmented copies also zoom in by up to this share of each side
         "freeze": "all",
         "lr_scale": 1.0,
         "train_bn": False,
@@ -106,6 +108,7 @@ DEFAULTS: dict[str, Any] = {
         "device": "auto",
         "threads": 1,               # PyTorch threads of the network (training, eval, localize); null: PyTorch's
         "loader_workers": None,     # processes building training batches (null: 1 when fine-tuning on >= 2 cores)
+        "ema": None,                # decay of an exponential moving average of the weights (null: none)
     },
     # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
     # pixel thresholds are in feature-image pixels (graph.long_side)
@@ -353,6 +356,10 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
             if d.get(key) is not None:
                 need(isinstance(d[key], int) and not isinstance(d[key], bool) and d[key] >= 2, f"data[{i}].{key}",
                      f"expected an integer >= 2, got {d[key]!r}")
+        for key in ("test_sequences", "holdout_sequences"):
+            if d.get(key) is not None:
+                need(isinstance(d[key], list) and all(isinstance(n, str) for n in d[key]), f"data[{i}].{key}",
+                     f"expected a list of sequence names, got {d[key]!r}")
         need(d.get("root") is not None, f"data[{i}].root",
              "the dataset root is required (set it in the config or with --set data.root=PATH)")
     variant = cfg["model"].get("variant")
@@ -364,6 +371,9 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
     for key in ("steps", "batch", "eval_every", "checkpoint_every", "log_every"):
         number(f"train.{key}", cfg["train"][key], positive=True, integer=True)
     number("train.seed", cfg["train"]["seed"], integer=True)
+    if cfg["train"]["ema"] is not None:
+        number("train.ema", cfg["train"]["ema"])
+        need(0 < cfg["train"]["ema"] < 1, "train.ema", f"the EMA decay must be in (0, 1), got {cfg['train']['ema']!r}")
     for key in ("window", "skip"):
         number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
     number("backbone.augment_copies", cfg["backbone"]["augment_copies"], integer=True)
@@ -371,6 +381,8 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
          f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")
     number("backbone.lr_scale", cfg["backbone"]["lr_scale"], positive=True)
     need(cfg["backbone"]["augment_copies"] >= 0, "backbone.augment_copies", "must be >= 0")
+    number("backbone.augment_crop", cfg["backbone"]["augment_crop"])
+    need(0 <= cfg["backbone"]["augment_crop"] < 0.5, "backbone.augment_crop", "must be in [0, 0.5)")
     need(cfg["train"]["device"] in ("auto", "cpu", "cuda") or str(cfg["train"]["device"]).startswith("cuda:"),
          "train.device", f"expected auto, cpu or cuda, got {cfg['train']['device']!r}")
     need(cfg["train"]["amp_dtype"] in ("bfloat16", "float16"), "train.amp_dtype", "bfloat16 or float16")

@@ -28,7 +28,8 @@ def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, 
     feats = compute_embeddings(frames, dataset_cache_dir(cache_root, frames), backbone_cfg["name"],
                                backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
                                batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
-                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"))
+                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"),
+                               crop=float(backbone_cfg.get("augment_crop") or 0.0))
     return feats if copies else feats.unsqueeze(0)
 
 
@@ -37,7 +38,8 @@ def image_source(cfg: dict) -> FrameImages | None:
     if not fine_tunes(cfg):
         return None
     bb = cfg["backbone"]
-    return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]))
+    return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]),
+                       crop=float(bb["augment_crop"]))
 
 
 def dataset_label(section: dict) -> str:

@@ -46,13 +46,16 @@ from transcamp.preprocess import augmented_copy, load_image
 _SHARD_RE = re.compile(r"^shard-(\d+)\.pt$")
 
 
-def cache_key(backbone: str, weights: str | None, short_side: int, copy: int = 0, seed: int = 0) -> str:
+def cache_key(backbone: str, weights: str | None, short_side: int, copy: int = 0, seed: int = 0,
+              crop: float = 0.0) -> str:
     """Folder name of one feature cache: backbone, weights, image size (and augmented copy)."""
     weights_tag = re.sub(r"[^A-Za-z0-9_.-]", "_", str(weights if weights is not None else "none"))
     if len(weights_tag) > 40:
         weights_tag = hashlib.sha1(weights_tag.encode()).hexdigest()[:12]
     key = f"{backbone}-{weights_tag}-s{int(short_side)}"
-    return key if copy == 0 else f"{key}-aug{copy}-seed{seed}"
+    if copy == 0:
+        return key
+    return f"{key}-aug{copy}-seed{seed}" + (f"-crop{float(crop):g}" if crop > 0 else "")
 
 
 class FeatureStore:
@@ -158,12 +161,13 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
                        weights: str | None = "imagenet", short_side: int = 256, copies: int = 0,
                        seed: int = 0, batch_size: int = 16, device: str | torch.device = "cpu",
                        progress: bool = True, encoder: BackboneEncoder | None = None, runtime: str | None = None,
-                       threads: int | None = None) -> torch.Tensor:
+                       threads: int | None = None, crop: float = 0.0) -> torch.Tensor:
     """Pooled features of ``frames``: ``[M,C]``, or ``[1+copies,M,C]`` when ``copies > 0``.
 
     Entry 0 along the first axis is the plain image, entries ``1..copies`` augmented copies.
     Features already in ``cache_dir`` are read back, the rest computed and written batch by batch.
     ``runtime`` / ``threads``: see :class:`BackboneEncoder` (used only when features are missing).
+    ``crop``: the zoom of the augmented copies (``preprocess.augmented_copy``).
     """
 
     frames = list(frames)
@@ -176,7 +180,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
     root = Path(cache_dir) / "embeddings"
     out = []
     for copy in range(copies + 1):
-        store = FeatureStore(root / cache_key(backbone, weights, short_side, copy, seed))
+        store = FeatureStore(root / cache_key(backbone, weights, short_side, copy, seed, crop))
         todo = store.missing(names)
         if todo:
             if encoder is None:
@@ -194,7 +198,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
                     except Exception as exc:
                         raise TransCampError(
                             f"embeddings: cannot read image {by_name[name].image}: {exc}") from exc
-                    images.append(augmented_copy(img, name, copy, seed) if copy else img)
+                    images.append(augmented_copy(img, name, copy, seed, crop) if copy else img)
                 store.add(chunk, _encode_mixed(encoder, images))
                 bar.update(len(chunk))
             bar.close()

@@ -174,14 +174,26 @@ class PhotometricAugment:
         return out
 
 
-def augmented_copy(image: np.ndarray, name: str, copy: int, seed: int = 0) -> np.ndarray:
+def augmented_copy(image: np.ndarray, name: str, copy: int, seed: int = 0, crop: float = 0.0) -> np.ndarray:
     """Copy ``copy`` (>= 1) of frame ``name``: photometric jitter fixed by ``(seed, name, copy)``.
 
+    ``crop`` > 0 also zooms in: a window of ``1 - u * crop`` of each side (u uniform in [0, 1]),
+    at a random place, resized back to the full image. The camera's pose is unchanged, only its
+    intrinsics (focal length, principal point) are, so the pose label stays right; the view
+    graph is built from the original images, whose keypoints and intrinsics stay consistent.
     The same function makes the cached augmented features (frozen backbone) and the augmented
     images of a fine-tuned backbone, so both training modes see the same augmented copies.
     """
     frame_seed = int.from_bytes(hashlib.sha1(f"{name}#{copy}".encode()).digest()[:4], "little")
-    return PhotometricAugment()(image, np.random.default_rng([seed, frame_seed]))
+    rng = np.random.default_rng([seed, frame_seed])
+    out = PhotometricAugment()(image, rng)
+    if crop > 0:
+        h, w = out.shape[:2]
+        keep = 1.0 - rng.uniform(0.0, crop)
+        cw, ch = max(1, int(round(w * keep))), max(1, int(round(h * keep)))
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+        out = cv2.resize(out[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+    return out
 
 
 class FrameImages:
@@ -193,8 +205,9 @@ class FrameImages:
     Decoded images are kept in memory up to ``cache_mb`` (they are read again every epoch).
     """
 
-    def __init__(self, backbone: str, short_side: int = 256, seed: int = 0, cache_mb: float = 1024.0):
-        self.short_side, self.seed = int(short_side), int(seed)
+    def __init__(self, backbone: str, short_side: int = 256, seed: int = 0, cache_mb: float = 1024.0,
+                 crop: float = 0.0):
+        self.short_side, self.seed, self.crop = int(short_side), int(seed), float(crop)
         self.normalize = ImageNormalizer.for_backbone(backbone)
         self.size: tuple[int, int] | None = None
         self._cache: dict[str, np.ndarray] = {}
@@ -226,5 +239,5 @@ class FrameImages:
         for i, frame in enumerate(frames):
             img = self._image(frame)
             copy = int(copies[i]) if copies is not None else 0
-            out.append(self.normalize(augmented_copy(img, frame.name, copy, self.seed) if copy else img))
+            out.append(self.normalize(augmented_copy(img, frame.name, copy, self.seed, self.crop) if copy else img))
         return torch.stack(out)

@@ -34,3 +34,18 @@ def test_sequence_list_and_load_errors(tmp_path):
     with pytest.raises(TransCampError, match="--root .*nope is not a folder"):
         load_dataset("nerf", tmp_path / "nope")
     assert set(FORMATS) == {"7scenes", "cambridge", "robotcar", "scannet", "colmap", "nerf", "llff", "kitti"}
+
+
+def test_holdout_sequences_validate_on_whole_training_walks(synth_scene):
+    """``data.holdout_sequences``: the test walk is dropped, the named training walk is "test"."""
+    ds = load_dataset("7scenes", synth_scene, holdout_sequences=["seq-02"])
+    assert ds.validation
+    assert {f.sequence for f in ds.split("train")} == {"seq-01"}
+    assert {f.sequence for f in ds.split("test")} == {"seq-02"}
+    assert "seq-03" not in {f.sequence for f in ds.frames}
+    with pytest.raises(TransCampError, match="seq-03.*not training sequences"):
+        load_dataset("7scenes", synth_scene, holdout_sequences=["seq-03"])
+    with pytest.raises(TransCampError, match="every training sequence"):
+        load_dataset("7scenes", synth_scene, holdout_sequences=["seq-01", "seq-02"])
+    with pytest.raises(TransCampError, match="set one of them"):
+        load_dataset("7scenes", synth_scene, holdout_sequences=["seq-02"], holdout_every=3)

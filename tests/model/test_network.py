@@ -195,3 +195,20 @@ def test_restore_without_backbone_weights_is_silent(recwarn):
     cfg = ModelConfig(backbone="efficientnet_lite0", hidden_dim=32)
     model = TransCamP(cfg, load_backbone_weights=False)
     assert model.backbone is not None and not [w for w in recwarn if "RANDOM" in str(w.message)]
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")
+def test_l2_input_norm_sees_only_the_descriptor_direction():
+    model = small_model("transcamp", input_norm="l2")
+    batch = random_batch(sizes=(4, 5), N=5, seed=9)
+    scaled = dict(batch, features=batch["features"] * 3.0)
+    a, b = model(batch), model(scaled)
+    assert torch.allclose(a["q"], b["q"], atol=1e-5) and torch.allclose(a["t"], b["t"], atol=1e-5)
+    plain = small_model("transcamp")(scaled)
+    assert not torch.allclose(plain["t"], b["t"], atol=1e-3)
+    alone = model(slice_window(batch, 0, 4))
+    assert torch.allclose(a["t"][0, :4], alone["t"][0], atol=1e-5)  # padding still inert
+    scripted = torch.jit.script(model)
+    assert torch.allclose(scripted(batch)["t"], a["t"], atol=1e-6)
+    with pytest.raises(TransCampError, match="input_norm"):
+        ModelConfig(input_norm="batch")

@@ -101,9 +101,11 @@ def test_geometric_schedule():
 # --------------------------------------------------------------------------- runs
 
 
-def test_resume_is_exact(scene, tmp_path):
+@pytest.mark.parametrize("ema", [None, 0.9])
+def test_resume_is_exact(scene, tmp_path, ema):
     root, cache = scene
-    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=6", "train.seed=3"))
+    ema_set = f"train.ema={ema or 'null'}"
+    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=6", "train.seed=3", ema_set))
     full = train(cfg, tmp_path / "full", progress=False)
     train(cfg, tmp_path / "cut", max_steps=3, progress=False)
     first = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)
@@ -115,6 +117,9 @@ def test_resume_is_exact(scene, tmp_path):
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)
     assert state_equal(a["model"], b["model"])
+    if ema:  # the checkpoint's model is the average; the raw weights resume the run
+        assert state_equal(a["model_raw"], b["model_raw"]) and a["ema_updates"] == 6
+        assert not state_equal(a["model"], a["model_raw"])
     assert a["sampler"] == b["sampler"] and a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 6
     rows = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     full_rows = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]

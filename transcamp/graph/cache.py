@@ -403,6 +403,7 @@ class GraphCache:
         self._kp_memo = keypoint_memo
         self._sizes: dict[str, tuple[int, int]] = {}
         self._pairs: dict[tuple[str, str], PairMatch | None] = {}
+        self._pair_seconds: dict[tuple[str, str], float | None] = {}
         self.last_run: dict = {}
         self.pairs: list[tuple[str, str]] = []
         self.summary: dict = {}
@@ -486,14 +487,15 @@ class GraphCache:
 
     def match(self, a: str, b: str) -> PairMatch | None:
         """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed."""
-        key = canonical(a, b)
-        if key not in self._pairs:
+        if (a, b) not in self._pairs:
+            key = canonical(a, b)
             r = self._read_pair(*key)
-            self._pairs[key] = None if r is None else r[0]
-        m = self._pairs[key]
-        if m is None:
-            return None
-        return m if key == (a, b) else m.swapped()
+            m = None if r is None else r[0]
+            self._pairs[key] = m
+            self._pair_seconds[key] = None if r is None else r[1]
+            # both directions are memoised: training windows ask for each pair many times
+            self._pairs[key[::-1]] = None if m is None else m.swapped()
+        return self._pairs[(a, b)]
 
     # prepare --------------------------------------------------------------
     def prepare(
@@ -544,7 +546,8 @@ class GraphCache:
             for chunk in chunks:
                 for arrays, (a, b) in zip(chunk, done):
                     write_atomic_npz(self.pair_path(a, b), **arrays)
-                    self._pairs.pop(canonical(a, b), None)
+                    for key in ((a, b), (b, a)):
+                        self._pairs.pop(key, None)
                     bar.update()
                     if callback:
                         callback("pair", f"{a}|{b}")
@@ -575,23 +578,21 @@ class GraphCache:
         names = [f.name for f in frames]
         by_name = {f.name: f for f in frames}
         degree = dict.fromkeys(names, 0)
-        scores, inliers, pair_sec, all_scores, rot_err, dir_err = [], [], [], [], [], []
+        scores, inliers, pair_sec, all_scores, checked = [], [], [], [], []
         for a, b in pairs:
-            r = self._read_pair(a, b)
-            if r is None:
+            m = self.match(a, b)
+            if m is None:
                 continue
-            m, sec = r
-            pair_sec.append(sec)
+            pair_sec.append(self._pair_seconds[canonical(a, b)])
             all_scores.append(m.score)
             if m.is_edge:
                 degree[a] += 1
                 degree[b] += 1
                 scores.append(m.score)
                 inliers.append(m.num_inliers)
-                errors = two_view_errors(m.rel_init, by_name[a], by_name[b]) if m.rel_init is not None else None
-                if errors is not None:
-                    rot_err.append(errors[0])
-                    dir_err.append(errors[1])
+                if m.rel_init is not None:
+                    checked.append((m.rel_init, by_name[a], by_name[b]))
+        rot_err, dir_err = (list(e) for e in _two_view_errors(checked))
         img_sec, nkp = [], []
         for n in names:
             if self.has_features(n):
@@ -628,17 +629,27 @@ def two_view_errors(rel_init: np.ndarray, fa, fb) -> tuple[float, float] | None:
     A check of the view graph: how well the essential-matrix poses that start the edges
     (``graph.two_view``) agree with the dataset's poses.
     """
+    rot, direction = _two_view_errors([(rel_init, fa, fb)])
+    return (float(rot[0]), float(direction[0])) if len(rot) else None
 
-    poses = [getattr(f, key, None) for f in (fa, fb) for key in ("q", "t")]
-    poses = [np.asarray(p, dtype=np.float64) if p is not None else None for p in poses]
-    if any(p is None or not np.isfinite(p).all() for p in poses):
-        return None
-    q_gt, t_gt = (np.asarray(x) for x in relative_qt(*(torch.from_numpy(p) for p in poses)))
-    rot = float(np.degrees(quat_angle(q_gt, rel_init[:4].astype(np.float64))))
-    t_est = rel_init[4:7].astype(np.float64)
-    norms = np.linalg.norm(t_gt) * np.linalg.norm(t_est)
-    if norms < 1e-12:
-        return rot, float("nan")
-    cos = float(np.clip(t_gt @ t_est / norms, -1.0, 1.0))
-    return rot, float(np.degrees(np.arccos(cos)))
 
+def _two_view_errors(edges: Sequence[tuple]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`two_view_errors` of many ``(rel_init, frame_a, frame_b)`` at once (one vectorised
+    pose computation); edges whose frames lack finite poses are left out."""
+    keep, poses = [], []
+    for rel, fa, fb in edges:
+        p = [getattr(f, key, None) for f in (fa, fb) for key in ("q", "t")]
+        p = [np.asarray(x, dtype=np.float64) if x is not None else None for x in p]
+        if all(x is not None and np.isfinite(x).all() for x in p):
+            keep.append(np.asarray(rel, dtype=np.float64))
+            poses.append(p)
+    if not keep:
+        return np.zeros(0), np.zeros(0)
+    rel = np.stack(keep)
+    q_gt, t_gt = relative_qt(*(torch.from_numpy(np.stack([p[k] for p in poses])) for k in range(4)))
+    rot = np.degrees(quat_angle(q_gt, torch.from_numpy(rel[:, :4])).numpy())
+    t_gt, t_est = t_gt.numpy(), rel[:, 4:7]
+    norms = np.linalg.norm(t_gt, axis=1) * np.linalg.norm(t_est, axis=1)
+    cos = np.clip((t_gt * t_est).sum(1) / np.maximum(norms, 1e-300), -1.0, 1.0)
+    direction = np.where(norms < 1e-12, np.nan, np.degrees(np.arccos(cos)))
+    return rot, direction

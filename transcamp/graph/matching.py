@@ -20,14 +20,14 @@ camera j's centre in camera i is ``-R^T t`` (unit; the scale is unobservable).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from transcamp.errors import TransCampError
 from transcamp.graph.features import Keypoints
-from transcamp.poses import matrix_to_quat, quat_to_matrix
+from transcamp.poses import matrix_to_quat
 
 IDENTITY7 = np.array([1, 0, 0, 0, 0, 0, 0], dtype=np.float32)
 
@@ -50,31 +50,37 @@ class PairMatch:
     num_matches: int
     score: float
     rel_init: np.ndarray | None = None
+    _rel_inverse: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def is_edge(self) -> bool:
         return self.score > 0
 
+    @property
+    def rel_inverse(self) -> np.ndarray | None:
+        """``T_ji``, the inverse of ``rel_init`` (computed once: every window of the pair needs it)."""
+        if self._rel_inverse is None and self.rel_init is not None:
+            self._rel_inverse = invert_rel(self.rel_init)
+        return self._rel_inverse
+
     def swapped(self) -> PairMatch:
         """The same match seen from j (indices swapped, relative pose inverted)."""
-        return PairMatch(
-            self.idx[:, ::-1].copy(),
-            self.xy_j,
-            self.xy_i,
-            self.num_inliers,
-            self.num_matches,
-            self.score,
-            None if self.rel_init is None else invert_rel(self.rel_init),
-        )
+        return PairMatch(self.idx[:, ::-1].copy(), self.xy_j, self.xy_i, self.num_inliers, self.num_matches,
+                         self.score, self.rel_inverse, self.rel_init)
 
 
 def invert_rel(rel: np.ndarray) -> np.ndarray:
     """Inverse of a 7-d relative pose (q conjugated, t -> -R^T t)."""
 
     rel = np.asarray(rel, dtype=np.float64)
-    q = rel[:4] * np.array([1, -1, -1, -1])
-    R_inv = quat_to_matrix(q)
-    t = -R_inv @ rel[4:7]
+    q = rel[:4] / max(float(np.linalg.norm(rel[:4])), 1e-12)
+    w, u = q[0], -q[1:]
+    v = rel[4:7]
+    # rotate t by the conjugate quaternion (w, -u): v + 2w (u x v) + 2 u x (u x v); numpy only,
+    # since this runs for every edge of every training window
+    uv = np.cross(u, v)
+    t = -(v + 2.0 * w * uv + 2.0 * np.cross(u, uv))
+    q = np.concatenate([[w], u])
     if q[0] < 0:
         q = -q
     return np.concatenate([q, t]).astype(np.float32)

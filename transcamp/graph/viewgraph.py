@@ -23,7 +23,7 @@ import torch
 
 from transcamp.errors import TransCampError
 from transcamp.graph.features import Keypoints, normalize_xy
-from transcamp.graph.matching import PairMatch, invert_rel, match_pair
+from transcamp.graph.matching import PairMatch, match_pair
 
 FIELDS = ("scores", "edge_mask", "corr", "corr_mask", "rel_init", "num_inliers")
 
@@ -109,7 +109,7 @@ def build_graph(
         g.corr_mask[i, j, :k] = g.corr_mask[j, i, :k] = True
         if m.rel_init is not None:
             g.rel_init[i, j] = m.rel_init
-            g.rel_init[j, i] = invert_rel(m.rel_init)
+            g.rel_init[j, i] = m.rel_inverse
     return g
 
 

@@ -17,10 +17,12 @@ implied by its absolute predictions and its attention the identity.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Dict, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..config import NETWORK_VARIANTS
@@ -57,6 +59,7 @@ class ModelConfig:
     ffn_mult: int = 2
     dropout: float = 0.0                   # the paper trains without dropout
     edge_head: str = "edge"                # "edge" | "nodes" (forced "nodes" without graph layers)
+    input_norm: str = "none"               # "none" | "l2": image features scaled to length sqrt(C) first
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -70,6 +73,8 @@ class ModelConfig:
         if self.variant not in VARIANTS:
             raise TransCampError(f"unknown model variant {self.variant!r}: "
                                  f"choose one of {', '.join(VARIANTS)}")
+        if self.input_norm not in ("none", "l2"):
+            raise TransCampError(f"unknown input_norm {self.input_norm!r}: use none or l2")
         if self.attention_scope not in ("edges", "global"):
             raise TransCampError(f"unknown attention scope {self.attention_scope!r}: use edges or global")
         if self.hidden_dim % self.heads or self.hidden_dim % 2:
@@ -133,6 +138,7 @@ class TransCamP(nn.Module):
         D = cfg.hidden_dim
         layers = cfg.effective_layers()
         self.is_posenet = cfg.variant == "posenet"
+        self.input_l2 = cfg.input_norm == "l2"
         self.backbone = None
         if cfg.backbone != "none":
             if load_backbone_weights:
@@ -192,6 +198,8 @@ class TransCamP(nn.Module):
             x, fmap = self.image_features(batch["images"], batch["node_mask"])
         node_mask = batch["node_mask"]
         B, N = x.shape[0], x.shape[1]
+        if self.input_l2:  # the descriptor's direction only, as retrieval compares them
+            x = F.normalize(x, dim=-1) * math.sqrt(x.shape[-1])
         keep = node_mask.unsqueeze(-1).to(x.dtype)
         x = x * keep
         p = _identity_pose(B, N, x)

@@ -43,6 +43,7 @@ from transcamp.model.retrieval import RetrievalLocalizer
 from transcamp.predict import predict_frames
 from transcamp.runs import load_checkpoint, read_weights_file, save_checkpoint, write_run_files
 from transcamp.training.distributed import Dist, init_distributed
+from transcamp.training.ema import WeightAverage
 from transcamp.training.loader import loader_workers, training_batches
 from transcamp.training.logs import MetricsLog
 from transcamp.training.optim import build_loss, build_optimizer, build_scheduler, param_groups
@@ -183,11 +184,14 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     sampler = WindowSampler(parts, cfg["graph"]["window"], cfg["graph"]["skip"], cfg["train"]["batch"], seed,
                             cfg["train"]["windows_per_epoch"], dist_info.rank, dist_info.world,
                             unordered=bool(cfg["graph"]["unordered"]))
+    ema = WeightAverage(model, float(cfg["train"]["ema"])) if cfg["train"]["ema"] else None
     step = 0
     if ckpt is not None:
         if ckpt.get("variant") != variant:
             raise TransCampError(f"--resume: the checkpoint is a {ckpt.get('variant')} run, the config says {variant}")
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(ckpt.get("model_raw", ckpt["model"]))
+        if ema is not None:
+            ema.load_state_dict({"updates": ckpt.get("ema_updates", 0), "shadow": ckpt["model"]})
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         if ckpt.get("scaler"):
@@ -208,8 +212,10 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     def checkpoint() -> None:
         if not dist_info.main:
             return
+        weights = {"model": model.state_dict()} if ema is None else {
+            "model": ema.shadow, "model_raw": model.state_dict(), "ema_updates": ema.updates}
         save_checkpoint(run_dir / "checkpoint.pt", {
-            "variant": variant, "model": model.state_dict(), "model_config": mc,
+            "variant": variant, **weights, "model_config": mc,
             "feature_dim": feature_dim, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "scaler": scaler.state_dict() if scaler.is_enabled() else None, "step": step,
             "sampler": trained_state, "rng": rng_state(), "config": cfg,
@@ -241,6 +247,8 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
             scaler.step(optimizer)
             scaler.update()
             scheduler.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             bar.update()
             if step % int(cfg["train"]["log_every"]) == 0 or step == stop_at:
@@ -250,7 +258,8 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
                 log.add(row)
                 bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{lr:.2e}")
             if dist_info.main and (step % int(cfg["train"]["eval_every"]) == 0 or step == steps):
-                last_eval = evaluate_parts(model, parts, cfg, device)
+                with ema.applied(model) if ema is not None else nullcontext():
+                    last_eval = evaluate_parts(model, parts, cfg, device)
                 if last_eval:
                     log.add({"step": step, **last_eval})
                 model.train()
@@ -263,6 +272,8 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     batches.close()
     checkpoint()
     log.close()
+    if ema is not None:
+        model.load_state_dict(ema.shadow)  # what the checkpoint's "model" holds
     seconds = time.perf_counter() - start
     if stopped:
         if dist_info.main:

@@ -109,6 +109,7 @@ DEFAULTS: dict[str, Any] = {
         "threads": 1,               # PyTorch threads of the network (training, eval, localize); null: PyTorch's
         "loader_workers": None,     # processes building training batches (null: 1 when fine-tuning on >= 2 cores)
         "ema": None,                # decay of an exponential moving average of the weights (null: none)
+        "reverse_windows": 0.0,     # probability that a training window is given in reverse time order
     },
     # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
     # pixel thresholds are in feature-image pixels (graph.long_side)
@@ -371,6 +372,8 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
     for key in ("steps", "batch", "eval_every", "checkpoint_every", "log_every"):
         number(f"train.{key}", cfg["train"][key], positive=True, integer=True)
     number("train.seed", cfg["train"]["seed"], integer=True)
+    number("train.reverse_windows", cfg["train"]["reverse_windows"])
+    need(0 <= cfg["train"]["reverse_windows"] <= 1, "train.reverse_windows", "must be a probability in [0, 1]")
     if cfg["train"]["ema"] is not None:
         number("train.ema", cfg["train"]["ema"])
         need(0 < cfg["train"]["ema"] < 1, "train.ema", f"the EMA decay must be in (0, 1), got {cfg['train']['ema']!r}")

@@ -4,7 +4,9 @@
 #
 # Chosen on the synthetic scene (seeds 0-2, 4 x 100 frames, held-out sequence 4; see
 # docs/training.md "Synthetic-scene settings"): two-view edge initialisation, and regularisation
-# for a 300-frame training set (weight decay, dropout, augmented feature copies).
+# for a 300-frame training set (weight decay, dropout, augmented feature copies). Reversed
+# training windows were chosen on validation walks (docs/training.md, "Levers on the synthetic
+# scene").
 data:
   format: 7scenes
   root: data/synth
@@ -39,3 +41,4 @@ train:
   checkpoint_every: 250
   log_every: 50
   threads: 1        # the model is tiny: one CPU thread is faster than several (no sync overhead)
+  reverse_windows: 0.5  # half the training windows run backwards: test walks may pass the other way

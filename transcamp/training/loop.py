@@ -183,7 +183,8 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     scaler = torch.amp.GradScaler("cuda", enabled=amp and device.type == "cuda" and amp_dtype == torch.float16)
     sampler = WindowSampler(parts, cfg["graph"]["window"], cfg["graph"]["skip"], cfg["train"]["batch"], seed,
                             cfg["train"]["windows_per_epoch"], dist_info.rank, dist_info.world,
-                            unordered=bool(cfg["graph"]["unordered"]))
+                            unordered=bool(cfg["graph"]["unordered"]),
+                            reverse=float(cfg["train"]["reverse_windows"]))
     ema = WeightAverage(model, float(cfg["train"]["ema"])) if cfg["train"]["ema"] else None
     step = 0
     if ckpt is not None:

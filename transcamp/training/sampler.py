@@ -14,15 +14,19 @@ class WindowSampler:
 
     Each epoch draws ``windows_per_epoch`` windows per part (default: one per ``window`` training
     frames), shuffles them, trims them to a multiple of ``batch * world`` and gives rank ``r``
-    every ``world``-th. With augmented features each node also draws which copy it uses. The
-    state is just ``(epoch, position)``, so a resumed run sees exactly the same windows.
+    every ``world``-th. With augmented features each node also draws which copy it uses.
+    ``reverse`` is the probability that a window is given in reverse capture order: test walks
+    may go either way through a scene, and the temporal layers should not learn the training
+    walks' direction. The state is just ``(epoch, position)``, so a resumed run sees exactly the
+    same windows.
     """
 
     def __init__(self, parts: list, size: int, skip: int, batch: int, seed: int,
-                 windows_per_epoch: int | None = None, rank: int = 0, world: int = 1, unordered: bool = False):
+                 windows_per_epoch: int | None = None, rank: int = 0, world: int = 1, unordered: bool = False,
+                 reverse: float = 0.0):
         self.parts, self.size, self.skip, self.batch = parts, int(size), int(skip), int(batch)
         self.seed, self.per_epoch, self.rank, self.world = int(seed), windows_per_epoch, rank, world
-        self.unordered = bool(unordered)
+        self.unordered, self.reverse = bool(unordered), float(reverse)
         self.epoch, self.pos = 0, 0
         self._items: list | None = None
 
@@ -48,6 +52,8 @@ class WindowSampler:
         for p, w in items[self.rank::self.world]:
             copies = self.parts[p].copies
             sel = rng.integers(0, copies, size=len(w)).tolist() if copies > 1 else [0] * len(w)
+            if self.reverse > 0 and rng.random() < self.reverse:  # no draw when off: old runs unchanged
+                w, sel = w[::-1], sel[::-1]
             out.append((p, w, sel))
         return out
 

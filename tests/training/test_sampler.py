@@ -14,8 +14,8 @@ def _part(n=40):
     return SimpleNamespace(train=frames, copies=1, neighbours=None)
 
 
-def _windows(reverse, steps=30, state=None):
-    s = WindowSampler([_part()], size=5, skip=1, batch=2, seed=4, reverse=reverse)
+def _windows(reverse, steps=30, state=None, size=5):
+    s = WindowSampler([_part()], size=size, skip=1, batch=2, seed=4, reverse=reverse)
     if state:
         s.load_state_dict(state)
     return [w for _ in range(steps) for _, w, _ in s.next_batch()], s.state_dict()
@@ -29,6 +29,7 @@ def test_reverse_windows_flip_about_the_given_share():
     assert 0.3 < len(backwards) / len(flipped) < 0.7
     assert all(w == sorted(w) or w == sorted(w, reverse=True) for w in flipped)
     assert all(w == sorted(w, reverse=True) for w in _windows(1.0)[0])
+    assert _windows(0.5, size=1) == _windows(0.0, size=1)  # one-frame windows draw nothing
 
 
 def test_reverse_windows_resume_exactly():

@@ -52,7 +52,8 @@ class WindowSampler:
         for p, w in items[self.rank::self.world]:
             copies = self.parts[p].copies
             sel = rng.integers(0, copies, size=len(w)).tolist() if copies > 1 else [0] * len(w)
-            if self.reverse > 0 and rng.random() < self.reverse:  # no draw when off: old runs unchanged
+            # no draw when off or for one-frame windows (PoseNet): such runs stay as they were
+            if self.reverse > 0 and len(w) > 1 and rng.random() < self.reverse:
                 w, sel = w[::-1], sel[::-1]
             out.append((p, w, sel))
         return out

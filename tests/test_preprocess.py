@@ -97,3 +97,14 @@ def test_crop_augmentation_zooms_into_the_same_view():
     # crops get their own feature caches; crop 0 keeps the folders of earlier versions
     assert cache_key("b", "imagenet", 256, 1, 0) == "b-imagenet-s256-aug1-seed0"
     assert cache_key("b", "imagenet", 256, 1, 0, 0.1) == "b-imagenet-s256-aug1-seed0-crop0.1"
+
+
+def test_runs_written_before_augment_crop_load_without_it():
+    """A run's config.yaml is read as written: one from before ``backbone.augment_crop`` means no crop."""
+    from transcamp.config import load_config
+    from transcamp.data import image_source
+
+    cfg = load_config("synth", ["data.root=/x", "backbone.freeze=partial", "backbone.augment_crop=0.2"])
+    assert image_source(cfg).crop == 0.2
+    del cfg["backbone"]["augment_crop"]
+    assert image_source(cfg).crop == 0.0

@@ -29,7 +29,7 @@ def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, 
                                backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
                                batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
                                runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"),
-                               crop=float(backbone_cfg.get("augment_crop") or 0.0))
+                               crop=augment_crop(backbone_cfg))
     return feats if copies else feats.unsqueeze(0)
 
 
@@ -38,8 +38,13 @@ def image_source(cfg: dict) -> FrameImages | None:
     if not fine_tunes(cfg):
         return None
     bb = cfg["backbone"]
-    return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]),
-                       crop=float(bb["augment_crop"]))
+    return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]), crop=augment_crop(bb))
+
+
+def augment_crop(backbone_cfg: dict) -> float:
+    """``backbone.augment_crop``; 0 in the config of a run trained before the key existed (a run's
+    ``config.yaml`` is read as it was written)."""
+    return float(backbone_cfg.get("augment_crop") or 0.0)
 
 
 def dataset_label(section: dict) -> str:

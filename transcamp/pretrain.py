@@ -62,8 +62,7 @@ def pretrain_config(config: str, overrides: list[str], roots: list[Path], cache:
 def pretrain(out: str | Path, rooms: int, config: str = "synth", overrides: list[str] | None = None,
              first_seed: int = 1000, sequences: int = 4, frames: int = 100, progress: bool = True) -> dict:
     """Render, prepare and train (each step resumed when already done); returns a summary."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out)  # created by the first room rendered
     start = time.perf_counter()
     roots = render_rooms(out, rooms, first_seed, sequences, frames, progress)
     rendered = time.perf_counter() - start

@@ -93,8 +93,9 @@ def prepare_frames(
     cache.last_run["features_reused"] = feat_run["features_reused"]
     cache.last_run.update(pairs_mode=pairs, k=k, r=r)
     cache.pairs = selected
-    cache.summary = cache.stats(frames, selected) if summary else {}
+    cache.summary = {}
     if summary:
+        cache.summary = cache.stats(frames, selected)
         write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True)
     write_atomic_json(cache.root / "current.json", {"settings": settings.to_dict()}, sort_keys=True)
     return cache

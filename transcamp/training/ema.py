@@ -39,9 +39,6 @@ class WeightAverage:
             else:
                 self.shadow[k].copy_(v)
 
-    def state_dict(self) -> dict:
-        return {"updates": self.updates, "shadow": self.shadow}
-
     def load_state_dict(self, state: dict) -> None:
         self.updates = int(state["updates"])
         for k, v in state["shadow"].items():

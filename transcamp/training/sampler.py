@@ -52,7 +52,7 @@ class WindowSampler:
         for p, w in items[self.rank::self.world]:
             copies = self.parts[p].copies
             sel = rng.integers(0, copies, size=len(w)).tolist() if copies > 1 else [0] * len(w)
-            # no draw when off or for one-frame windows (PoseNet): such runs stay as they were
+            # no draw when off (such runs stay as they were) or for a one-frame window (nothing to turn)
             if self.reverse > 0 and len(w) > 1 and rng.random() < self.reverse:
                 w, sel = w[::-1], sel[::-1]
             out.append((p, w, sel))

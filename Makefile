@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/transcamp demo --out runs/demo
 
-# one pytest-xdist worker per core (README, "Tests", has the timings)
+# one pytest-xdist worker per core; loadscope keeps a module on one worker, so its module fixtures
+# are built once (README, "Tests", has the timings)
 test: lint
-	$(PY) -m pytest -q -n auto
+	$(PY) -m pytest -q -n auto --dist loadscope
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check transcamp tests scripts

@@ -10,6 +10,7 @@ import torch
 from transcamp import cli
 from transcamp.demo import run_demo, side_by_side
 from transcamp.errors import TransCampError
+from transcamp.hardware import usable_cores
 
 
 @pytest.fixture(autouse=True)
@@ -36,6 +37,8 @@ def test_fast_demo_outputs_and_resume(tmp_path, capsys):
     assert 0 <= summary["refine"]["refined_share"] <= 1 and "transcamp+refine" in printed
     assert (out / "eval" / "transcamp-refine" / "predictions_raw.txt").is_file()
     assert set(summary["transcamp_beats_posenet"]) == {"median_translation", "median_rotation"}
+    if usable_cores() >= 2:  # posenet and the map came from the second process
+        assert {"map", "wait_second_process", "train_posenet"} <= set(summary["seconds"])
 
     again = run_demo(out, fast=True, device="cpu", progress=False)
     assert again["actions"] == {"synth": "reused", "train_transcamp": "reused (step 12)",

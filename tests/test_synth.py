@@ -83,6 +83,20 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     assert (a / pose).read_bytes() != (c / pose).read_bytes()
 
 
+def test_parallel_rendering_writes_the_same_files(tmp_path, monkeypatch):
+    monkeypatch.setattr(synth, "RENDER_CHUNK", 2)  # 3 sequences x 3 frames: 6 tasks over 2 processes
+    kw = dict(seed=0, num_sequences=3, frames_per_sequence=3, test_sequences=1, size=(64, 48))
+    a = synth.synthesize(tmp_path / "a", workers=1, **kw)
+    b = synth.synthesize(tmp_path / "b", workers=2, **kw)
+    names = sorted(p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file() and p.name != "synth.json")
+    assert len(names) == 3 * 3 * 3 + 4
+    assert names == sorted(p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file() and p.name != "synth.json")
+    for n in names:
+        assert (a / n).read_bytes() == (b / n).read_bytes(), n
+    with pytest.raises(TransCampError, match="--workers"):
+        synth.synthesize(tmp_path / "c", workers=-1, **kw)
+
+
 def test_depth_is_consistent_between_frames(synth_scene):
     """Backproject frame i's depth, move it into frame j with the poses, compare with j's depth."""
     K = np.loadtxt(synth_scene / "intrinsics.txt")

@@ -128,6 +128,8 @@ DEFAULTS: dict[str, Any] = {
         "max_shift": None,          # ... and its centre at most this far from the prior (world units) ...
         "max_shift_extent": 0.25,   # ... default: this share of the training cameras' extent (diagonal)
         "max_rotation_deg": 45.0,   # ... and its rotation at most this far from the prior
+        "reselect": 2,              # rounds of choosing the views again around an accepted pose (0: off)
+        "retrieval_fallback": True, # a frame rejected from its prior is tried from its nearest training image
         "window": True,             # joint refinement of each prediction window
         "neighbour_views": True,    # in a window, retry a rejected frame from views around a localized neighbour
         "window_adjust": "rescued", # frames the window adjustment moves: rescued, all or none
@@ -411,18 +413,19 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
          f"unknown runtime {cfg['backbone']['runtime']!r} (one of {', '.join(BACKBONE_RUNTIMES)})")
     ref = cfg["refine"]
     for key in ("map_neighbours", "min_track", "views", "min_inliers", "window_min_inliers", "window_iterations",
-                "ransac_iterations"):
-        number(f"refine.{key}", ref[key], positive=key != "window_iterations", integer=True)
+                "ransac_iterations", "reselect"):
+        number(f"refine.{key}", ref[key], positive=key not in ("window_iterations", "reselect"), integer=True)
     for key in ("map_view_angle", "map_max_error", "view_angle", "threshold", "max_shift_extent", "max_rotation_deg",
                 "window_max_change"):
         number(f"refine.{key}", ref[key], positive=True)
     for key in ("min_parallax_deg", "min_inlier_ratio", "seed"):
         number(f"refine.{key}", ref[key])
+    need(ref["reselect"] >= 0, "refine.reselect", f"expected an integer >= 0, got {ref['reselect']!r}")
     need(ref["min_track"] >= 2, "refine.min_track", "a map point needs at least 2 observations")
     need(0 <= ref["min_inlier_ratio"] <= 1, "refine.min_inlier_ratio", "must be in [0, 1]")
     if ref["max_shift"] is not None:
         number("refine.max_shift", ref["max_shift"], positive=True)
-    for key in ("window", "verify", "neighbour_views"):
+    for key in ("window", "verify", "neighbour_views", "retrieval_fallback"):
         need(isinstance(ref[key], bool), f"refine.{key}", f"expected true or false, got {ref[key]!r}")
     need(ref["window_adjust"] in ("rescued", "all", "none"), "refine.window_adjust",
          f"expected rescued, all or none, got {ref['window_adjust']!r}")

@@ -6,7 +6,9 @@ Stages, each skipped when its result is already in ``--out`` (so an interrupted 
 2. ``prepare`` – embeddings, features and matches of both splits into ``OUT/cache``
    (``data.load_parts``; training and evaluation read them back);
 3. ``train`` – ``transcamp`` and ``posenet`` with the packaged ``synth`` config into
-   ``OUT/runs/VARIANT`` (resumed from its checkpoint when cut short);
+   ``OUT/runs/VARIANT`` (resumed from its checkpoint when cut short). On a CPU with two or more
+   cores, PoseNet trains in a second process while TransCamP trains, and that process then
+   builds the map of the training views that ``--refine`` needs (each single-threaded);
 4. ``eval`` – ``transcamp eval`` of both runs into ``OUT/eval/VARIANT``, and of the transcamp
    run with ``--refine`` (geometric refinement against the training views) into
    ``OUT/eval/transcamp-refine``;
@@ -22,18 +24,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import time
 from pathlib import Path
 
+import cv2
 import torch
 
 from transcamp.config import cache_root, load_config
 from transcamp.data import load_parts
+from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
-from transcamp.hardware import resolve_device
+from transcamp.hardware import resolve_device, single_threaded_children, usable_cores
 from transcamp.metrics import json_safe
 from transcamp.plots import plot_cdf, plot_trajectory
+from transcamp.refine import RefineSettings
+from transcamp.refine.runs import config_map
 from transcamp.runs import checkpoint_step
 from transcamp.synth import synthesize
 from transcamp.training.loop import train
@@ -103,6 +110,21 @@ def _train(cfg: dict, run_dir: Path, progress: bool) -> str:
     return "trained"
 
 
+def _side_job(cfg: dict, run_dir: str, map_cfg: dict) -> dict:
+    """The second process of the demo: train PoseNet, then build the refinement map of the
+    training views (``map_cfg``: the TransCamP run's config, whose ``refine`` and ``graph``
+    sections ``eval --refine`` reads); returns what it did and the seconds of each part."""
+    cv2.setNumThreads(1)  # one thread for everything (OpenMP and OpenBLAS: single_threaded_children)
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    action = _train(cfg, Path(run_dir), progress=False)
+    t1 = time.perf_counter()
+    train = load_section(map_cfg["data"]).split("train")
+    config_map(map_cfg["graph"], train, RefineSettings.from_config(map_cfg["refine"]), cache_root(map_cfg),
+               progress=False)
+    return {"action": action, "train_seconds": t1 - t0, "map_seconds": time.perf_counter() - t1}
+
+
 def _fmt(v, digits: int = 3) -> str:
     return "n/a" if v is None or v != v else f"{v:.{digits}f}"
 
@@ -126,6 +148,35 @@ def side_by_side(summaries: dict[str, dict]) -> str:
         lines.append(f"{title:28}" + "".join(f"{_fmt(v, 1):>{width + 2}}" for v in vals))
     lines.append(f"{'test frames':28}" + "".join(f"{summaries[lab]['num_frames']:>{width + 2}}" for lab in labels))
     return "\n".join(lines)
+
+
+def _train_and_eval(configs: dict, out: Path, device: str, progress: bool, side, times: dict,
+                    actions: dict) -> dict:
+    """Train (or take from the second process, ``side``) and evaluate each variant."""
+    results = {}
+    for variant in VARIANTS:
+        t0 = time.perf_counter()
+        if variant == "posenet" and side is not None:
+            done = side.get()
+            actions["train_posenet"] = done["action"]
+            times["train_posenet"], times["map"] = done["train_seconds"], done["map_seconds"]
+            times["wait_second_process"] = time.perf_counter() - t0
+            print(f"[demo] train posenet (second process): {done['action']} ({done['train_seconds']:.1f} s), "
+                  f"then the map ({done['map_seconds']:.1f} s); waited {times['wait_second_process']:.1f} s",
+                  flush=True)
+        else:
+            actions[f"train_{variant}"] = _train(configs[variant], out / "runs" / variant, progress)
+            times[f"train_{variant}"] = time.perf_counter() - t0
+            print(f"[demo] train {variant}: {actions[f'train_{variant}']} ({times[f'train_{variant}']:.1f} s)",
+                  flush=True)
+        t0 = time.perf_counter()
+        results[variant] = evaluate_run(out / "runs" / variant, "test", out / "eval" / variant, device,
+                                        progress=False)
+        times[f"eval_{variant}"] = time.perf_counter() - t0
+        print(f"[demo] eval {variant}: median {results[variant].summary['median_translation_error']:.3f} "
+              f"{results[variant].units}, {results[variant].summary['median_rotation_error_deg']:.2f} deg "
+              f"({times[f'eval_{variant}']:.1f} s)", flush=True)
+    return results
 
 
 def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "auto", threads: int | None = 1,
@@ -155,20 +206,21 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     times["prepare"] = time.perf_counter() - t0
     print(f"[demo] prepare (embeddings, features, matches): {graph_stats} ({times['prepare']:.1f} s)", flush=True)
 
-    results = {}
-    for variant in VARIANTS:
-        cfg = demo_config(scene, out / "cache", variant, mode, device)
-        t0 = time.perf_counter()
-        actions[f"train_{variant}"] = _train(cfg, out / "runs" / variant, progress)
-        times[f"train_{variant}"] = time.perf_counter() - t0
-        print(f"[demo] train {variant}: {actions[f'train_{variant}']} ({times[f'train_{variant}']:.1f} s)", flush=True)
-        t0 = time.perf_counter()
-        results[variant] = evaluate_run(out / "runs" / variant, "test", out / "eval" / variant, device,
-                                        progress=False)
-        times[f"eval_{variant}"] = time.perf_counter() - t0
-        print(f"[demo] eval {variant}: median {results[variant].summary['median_translation_error']:.3f} "
-              f"{results[variant].units}, {results[variant].summary['median_rotation_error_deg']:.2f} deg "
-              f"({times[f'eval_{variant}']:.1f} s)", flush=True)
+    configs = {v: demo_config(scene, out / "cache", v, mode, device) for v in VARIANTS}
+    pool = side = None
+    if device == "cpu" and usable_cores() >= 2:
+        with single_threaded_children():
+            pool = mp.get_context("spawn").Pool(1)
+        side = pool.apply_async(_side_job, (configs["posenet"], str(out / "runs" / "posenet"), configs["transcamp"]))
+        pool.close()
+        print("[demo] train posenet, then the map of the training views: in a second process", flush=True)
+    try:
+        results = _train_and_eval(configs, out, device, progress, side, times, actions)
+    finally:
+        if pool is not None:
+            pool.terminate()  # no-op once the second process is done; stops it when the first failed
+            pool.join()
+
 
     t0 = time.perf_counter()
     refined = REFINED.removesuffix("+refine")

@@ -51,6 +51,29 @@ def fork_guard():
         cv2.setNumThreads(threads)
 
 
+ENV_WORKERS = "TRANSCAMP_WORKERS"  # the default count of worker processes (prepare's features and matching, synth)
+
+
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def single_threaded_children():
+    """Processes started inside this block (spawned: they read their environment at start-up) run
+    OpenMP, OpenBLAS and MKL with one thread: a helper process beside a busy one must not run a
+    second thread on the core the first one needs."""
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    os.environ.update({k: "1" for k in THREAD_ENV})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def usable_cores() -> int:
     """CPU cores this process may run on (its affinity mask, else the machine's count)."""
     try:

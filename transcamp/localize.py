@@ -257,7 +257,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
                                                                           progress, pairs=[])
             q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
-                                                  overrides=overrides, progress=progress, train_frames=train)
+                                                  overrides=overrides, progress=progress, train_frames=train,
+                                                  query_embeddings=emb)
     names = [f.name for f in frames]
     no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)
     mode = "sequential" if sequential else "unordered"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -25,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
+from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
 
 ROOM = (4.0, 3.0, 2.5)
 PIXELS_PER_METRE = 180.0
@@ -621,10 +623,30 @@ def _write_frame(path_stem: Path, r: Render, pose: np.ndarray, depth: bool) -> N
     np.savetxt(str(path_stem) + ".pose.txt", pose, fmt="%.9f", delimiter="\t")
 
 
+RENDER_CHUNK = 25  # frames per rendering task
+_RENDER_JOB = None  # what the forked rendering workers read: set by synthesize for its pool's lifetime
+
+
+def _render_chunk(job: tuple[int, int, int]) -> int:
+    """Render and write frames ``i0 .. i1-1`` of sequence ``s``; returns how many."""
+    s, i0, i1 = job
+    scene, K, out, seed, frames_per_sequence, num_train, width, height, noise, depth = _RENDER_JOB
+    poses = trajectory(seed, s, frames_per_sequence, num_train)
+    for i in range(i0, i1):
+        noise_rng = np.random.default_rng([seed, 5, s, i]) if noise else None
+        _write_frame(out / f"seq-{s + 1:02d}" / f"frame-{i:06d}", render(scene, K, poses[i], width, height, noise_rng),
+                     poses[i], depth)
+    return i1 - i0
+
+
 def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequence: int = 100,
                test_sequences: int = 1, size: tuple[int, int] = (341, 256), depth: bool = True,
-               noise: bool = True, progress: bool = False) -> Path:
+               noise: bool = True, progress: bool = False, workers: int | None = None) -> Path:
     """Render the synthetic scene into ``out_dir`` in the 7Scenes layout and return ``out_dir``.
+
+    Frames render in ``workers`` forked processes (default: the usable cores, or
+    ``$TRANSCAMP_WORKERS``); every frame's noise has its own seed, so the files are the same
+    whatever the count.
 
     Writes ``seq-XX/frame-XXXXXX.{color.png,depth.png,pose.txt}`` (depth in millimetres, uint16,
     optional), ``TrainSplit.txt`` / ``TestSplit.txt`` (the last ``test_sequences`` sequences are
@@ -642,21 +664,24 @@ def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequen
     K = intrinsics(width, height)
     num_train = num_sequences - test_sequences
     total = num_sequences * frames_per_sequence
-    bar = None
-    if progress:
-
-        bar = tqdm(total=total, unit="frame", desc="rendering")
+    jobs = [(s, i0, min(i0 + RENDER_CHUNK, frames_per_sequence)) for s in range(num_sequences)
+            for i0 in range(0, frames_per_sequence, RENDER_CHUNK)]
     for s in range(num_sequences):
-        seq_dir = out / f"seq-{s + 1:02d}"
-        seq_dir.mkdir(exist_ok=True)
-        poses = trajectory(seed, s, frames_per_sequence, num_train)
-        for i, pose in enumerate(poses):
-            noise_rng = np.random.default_rng([seed, 5, s, i]) if noise else None
-            r = render(scene, K, pose, width, height, noise_rng)
-            _write_frame(seq_dir / f"frame-{i:06d}", r, pose, depth)
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
+        (out / f"seq-{s + 1:02d}").mkdir(exist_ok=True)
+    global _RENDER_JOB
+    _RENDER_JOB = (scene, K, out, seed, frames_per_sequence, num_train, width, height, noise, depth)
+    bar = tqdm(total=total, unit="frame", desc="rendering", disable=not progress)
+    try:
+        workers = min(resolve_count(workers, ENV_WORKERS, "--workers"), len(jobs))
+        if workers > 1:
+            with fork_guard(), mp.get_context("fork").Pool(workers) as pool:
+                for done in pool.imap_unordered(_render_chunk, jobs):
+                    bar.update(done)
+        else:
+            for job in jobs:
+                bar.update(_render_chunk(job))
+    finally:
+        _RENDER_JOB = None
         bar.close()
     train = [f"sequence{s + 1}" for s in range(num_train)]
     test = [f"sequence{s + 1}" for s in range(num_train, num_sequences)]
@@ -694,13 +719,16 @@ def configure_parser(parser) -> None:
     parser.add_argument("--height", type=int, default=256, help="image height in pixels (default 256)")
     parser.add_argument("--no-depth", action="store_true", help="do not write depth images")
     parser.add_argument("--no-noise", action="store_true", help="do not add pixel noise")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="rendering processes (default: the usable cores, or $TRANSCAMP_WORKERS)")
 
 
 def run(args) -> int:
     start = time.perf_counter()
     out = synthesize(args.out, seed=args.seed, num_sequences=args.sequences, frames_per_sequence=args.frames,
                      test_sequences=args.test_sequences, size=(args.width, args.height),
-                     depth=not args.no_depth, noise=not args.no_noise, progress=True)
+                     depth=not args.no_depth, noise=not args.no_noise, progress=True,
+                     workers=args.workers)
     seconds = time.perf_counter() - start
     n = args.sequences * args.frames
     train = args.sequences - args.test_sequences

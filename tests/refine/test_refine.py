@@ -16,7 +16,7 @@ from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.metrics import pose_errors
 from transcamp.refine import RefineSettings, build_map, read_report, refine_predictions
 from transcamp.refine.cameras import View
-from transcamp.refine.pipeline import owners
+from transcamp.refine.pipeline import owners, retrieved_poses
 from transcamp.windows import test_windows as tiling
 
 
@@ -176,3 +176,80 @@ def test_view_projection_and_pose_round_trip(synth_map):
     q, c = absolute.pose_of(view)
     np.testing.assert_allclose(q, f.q * np.sign(f.q[0]), atol=1e-9)
     np.testing.assert_allclose(c, f.t, atol=1e-12)
+
+
+def _nearest_training_poses(synth_map, frames):
+    """What retrieval would return at best: the pose of the training frame nearest each frame."""
+    C = np.stack([f.t for f in synth_map.train])
+    near = [int(np.argmin(np.linalg.norm(C - f.t, axis=1))) for f in frames]
+    return (np.stack([synth_map.train[j].q for j in near]).astype(np.float64),
+            np.stack([synth_map.train[j].t for j in near]).astype(np.float64))
+
+
+def test_a_frame_rejected_from_its_prior_is_localized_from_its_retrieved_image(synth_map):
+    """A prior 5 m off is beyond the shift bound: the retry from the views around the retrieved
+    training image localizes the frame (path ``retrieved``); without the fallback it keeps the prior."""
+    test = synth_map.test[:4]
+    q0, t0 = perturbed(test, 0.1, 3.0, seed=4)
+    t0[1] += np.array([5.0, 0.0, 0.0])
+    retrieved = _nearest_training_poses(synth_map, test)
+    settings = RefineSettings(window=False)
+    off = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache,
+                             dataclasses.replace(settings, retrieval_fallback=False), retrieved=retrieved)[2]
+    assert off.results[1].path == "prior"
+    q1, t1, report = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache, settings,
+                                        retrieved=retrieved)
+    res = report.results[1]
+    assert res.path == "retrieved" and res.inliers >= 30 and "retrieved" in res.reason
+    assert res.shift == pytest.approx(np.linalg.norm(t1[1] - t0[1]))
+    te, re_deg = pose_errors(q1, t1, *_gt(test))
+    assert te[1] < 0.01 and re_deg[1] < 0.5
+    assert [r.path for i, r in enumerate(report.results) if i != 1] == ["absolute"] * 3
+    assert report.summary()["paths"]["retrieved"] == 1
+    # a retrieved pose equal to the prior is not tried twice: same rejection, same pose
+    same = refine_predictions(test[1:2], q0[1:2], t0[1:2], synth_map.smap, synth_map.test_cache, settings,
+                              retrieved=(q0[1:2], t0[1:2]))
+    assert same[2].results[0].path == "prior" and same[2].results[0].reason == off.results[1].reason
+    assert np.array_equal(same[1], t0[1:2])
+    with pytest.raises(TransCampError, match="retrieved poses"):
+        refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache, retrieved=(q0[:2], t0[:2]))
+
+
+def test_accepted_poses_choose_their_views_again(synth_map):
+    """With ``reselect`` an accepted pose selects the views once more and is estimated from those; the
+    views a frame reports are then the ones its first estimate selects, and the poses stay as precise."""
+    test = synth_map.test
+    q0, t0 = perturbed(test, 0.3, 8.0, seed=5)
+    once = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache,
+                              RefineSettings(window=False, reselect=0))
+    again = refine_predictions(test, q0, t0, synth_map.smap, synth_map.test_cache, RefineSettings(window=False))
+    changed = 0
+    assert (once[2].paths == "absolute").sum() >= 0.8 * len(test)
+    for r0, r1 in zip(once[2].results, again[2].results):
+        assert r1.path == r0.path
+        if r0.path != "absolute":
+            continue
+        chosen = [synth_map.smap.names[int(v)] for v in absolute.select_views(synth_map.smap, r0.estimate,
+                                                                            RefineSettings())]
+        assert set(r1.views) in (set(chosen), set(r0.views))
+        changed += set(r1.views) != set(r0.views)
+    assert changed > 0
+    ok = once[2].refined
+    te0 = pose_errors(once[0], once[1], *_gt(test))[0][ok]
+    te1 = pose_errors(again[0], again[1], *_gt(test))[0][ok]
+    assert np.median(te1) < 0.005 and te1.max() < 0.02 and np.median(te1) <= 1.2 * np.median(te0)
+
+
+def test_retrieved_poses_are_the_nearest_training_frames_by_cosine(synth_map):
+    train = synth_map.train[:5]
+    rng = np.random.default_rng(0)
+    d_train = rng.normal(size=(5, 8))
+    d_query = 3.0 * d_train[[4, 0, 2]] + 0.01 * rng.normal(size=(3, 8))  # scaled: cosine, not distance
+    q, t = retrieved_poses(d_query, d_train, train)
+    for row, j in enumerate([4, 0, 2]):
+        np.testing.assert_array_equal(q[row], train[j].q)
+        np.testing.assert_array_equal(t[row], train[j].t)
+    with pytest.raises(TransCampError, match="refine.reselect"):
+        RefineSettings(reselect=-1)
+    with pytest.raises(TransCampError, match="refine.retrieval_fallback"):
+        load_config("synth", ["data.root=x", "refine.retrieval_fallback=3"])

@@ -43,7 +43,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.viewgraph import ViewGraph, build_graph
-from transcamp.hardware import fork_guard, resolve_count
+from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
 from transcamp.io import write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
@@ -191,7 +191,6 @@ def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, 
 # the parent writes every file, in the serial order, so the cache, the callbacks and what an
 # interrupted prepare leaves behind are those of the serial path.
 
-ENV_WORKERS = "TRANSCAMP_WORKERS"
 PAIR_CHUNK = 4   # pairs per task: consecutive pairs share frames, a worker keeps their keypoints
 _POOL: list = []  # [(workers, Pool)] while a pool is open
 _WORKER_KP: OrderedDict[str, Keypoints] = OrderedDict()

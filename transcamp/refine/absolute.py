@@ -4,11 +4,14 @@ Absolute poses come from poselib's LO-RANSAC (P3P minimal solver, local optimisa
 Cauchy-robust Levenberg-Marquardt refinement of the reprojection error on the inliers
 (``poselib.estimate_absolute_pose``); the prior is passed as an initial hypothesis. An estimate
 is accepted only when it passes every criterion of :func:`acceptance` (inlier count, inlier
-ratio, distance from the prior); otherwise the frame keeps its prior exactly.
+ratio, distance from the prior); otherwise the frame keeps its prior exactly. An accepted
+estimate then chooses the views again (``reselect`` rounds): a prior that is degrees off picks
+views that only partly overlap the image, the verified pose picks the ones that do.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -26,13 +29,18 @@ from transcamp.refine.settings import RefineSettings
 @dataclass
 class Query:
     """One query frame ready for refinement: undistorted keypoints, ``K_image`` of the image as
-    stored (``K`` at feature resolution), and its prior pose (camera-to-world ``q``, centre ``t``)."""
+    stored (``K`` at feature resolution), and its prior pose (camera-to-world ``q``, centre ``t``).
+
+    ``matches`` memoises the frame's 2D-3D candidates per training view, shared by the copies
+    :meth:`with_prior` makes, so retries from other priors match each view once.
+    """
 
     name: str
     kp: Keypoints
     K_image: np.ndarray
     q: np.ndarray
     t: np.ndarray
+    matches: dict = field(default_factory=dict, repr=False)
 
     @property
     def K(self) -> np.ndarray:
@@ -41,6 +49,10 @@ class Query:
     @property
     def prior(self) -> View:
         return View.from_pose(self.K, self.q, self.t)
+
+    def with_prior(self, q: np.ndarray, t: np.ndarray) -> Query:
+        """The same frame (and match memo) with another prior pose."""
+        return dataclasses.replace(self, q=np.asarray(q, np.float64), t=np.asarray(t, np.float64))
 
 
 @dataclass
@@ -112,16 +124,20 @@ def correspondences(query: Query, smap: SceneMap, views: np.ndarray, match_kwarg
 
     ``verify`` adds the epipolar verification of ``match_pair`` (essential matrix) per view; without
     it the LO-RANSAC of the absolute pose is the geometric verification (as in hloc's localizer).
+    Each view's candidates are memoised in ``query.matches``.
     """
     out = []
     for v in views:
-        kp_v, ids = smap.map_keypoints(int(v))
-        if verify:
-            idx = match_pair(query.kp, kp_v, K_i=query.K_image, K_j=smap.K_image[v], **match_kwargs).idx
-        else:
-            idx = mutual_ratio_matches(query.kp.desc, kp_v.desc, match_kwargs["ratio"])
-        if len(idx):
-            out.append(np.stack([idx[:, 0].astype(np.int64), ids[idx[:, 1]]], 1))
+        key = (int(v), bool(verify))
+        if key not in query.matches:
+            kp_v, ids = smap.map_keypoints(int(v))
+            if verify:
+                idx = match_pair(query.kp, kp_v, K_i=query.K_image, K_j=smap.K_image[v], **match_kwargs).idx
+            else:
+                idx = mutual_ratio_matches(query.kp.desc, kp_v.desc, match_kwargs["ratio"])
+            query.matches[key] = np.stack([idx[:, 0].astype(np.int64), ids[idx[:, 1]]], 1) if len(idx) else None
+        if query.matches[key] is not None:
+            out.append(query.matches[key])
     if not out:
         return np.zeros((0, 2), np.int64)
     return np.unique(np.concatenate(out), axis=0)
@@ -192,9 +208,22 @@ def pose_of(view: View) -> tuple[np.ndarray, np.ndarray]:
     return q / np.linalg.norm(q), view.centre
 
 
+def _attempt(query: Query, smap: SceneMap, views: np.ndarray, settings: RefineSettings, match_kwargs: dict,
+             initial: View) -> tuple[np.ndarray, View | None, np.ndarray]:
+    """2D-3D candidates against ``views`` and the LO-RANSAC estimate: ``(corr, pose or None, inlier mask)``."""
+    corr = correspondences(query, smap, views, match_kwargs, settings.verify)
+    est, mask = estimate(query, query.kp.xy[corr[:, 0]], smap.points[corr[:, 1]], settings, initial=initial)
+    return corr, est, mask
+
+
 def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_kwargs: dict,
                  bound: float) -> FrameResult:
-    """Refine one frame against the map; falls back to the prior (exactly) on any failure."""
+    """Refine one frame against the map; falls back to the prior (exactly) on any failure.
+
+    An accepted estimate selects the views again; when they differ, the frame is estimated anew
+    from them (up to ``settings.reselect`` rounds) and the new estimate replaces the old one
+    when it passes the same acceptance criteria against the prior.
+    """
     t0 = time.perf_counter()
     prior = query.prior
     res = FrameResult(query.name, "prior", np.array(query.q, np.float64), np.array(query.t, np.float64))
@@ -209,21 +238,29 @@ def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_k
         elif len(query.kp) == 0:
             res.reason = "no keypoints"
         else:
-            res.corr = correspondences(query, smap, views, match_kwargs, settings.verify)
+            res.corr, est, mask = _attempt(query, smap, views, settings, match_kwargs, prior)
             res.matches = len(res.corr)
-            x = query.kp.xy[res.corr[:, 0]]
-            X = smap.points[res.corr[:, 1]]
-            est, mask = estimate(query, x, X, settings, initial=prior)
             res.inlier_mask, res.estimate = mask, est
             res.inliers = int(mask.sum())
             res.inlier_ratio = res.inliers / max(res.matches, 1)
             res.reason = acceptance(est, prior, res.inliers, res.matches, bound, settings)
             if res.matches < 4:
                 res.reason = f"{res.matches} 2D-3D matches"
+            for _ in range(settings.reselect if not res.reason else 0):
+                again = select_views(smap, res.estimate, settings)
+                if set(again.tolist()) == set(views.tolist()):
+                    break
+                corr, est, mask = _attempt(query, smap, again, settings, match_kwargs, res.estimate)
+                if acceptance(est, prior, int(mask.sum()), len(corr), bound, settings):
+                    break
+                views, res.views = again, [smap.names[int(v)] for v in again]
+                res.corr, res.estimate, res.inlier_mask = corr, est, mask
+                res.matches, res.inliers = len(corr), int(mask.sum())
+                res.inlier_ratio = res.inliers / max(res.matches, 1)
             if not res.reason:
                 res.path = "absolute"
-                res.q, res.t = pose_of(est)
+                res.q, res.t = pose_of(res.estimate)
                 res.shift = float(np.linalg.norm(res.t - query.t))
-                res.rotation_deg = rotation_angle_deg(est.R, prior.R)
+                res.rotation_deg = rotation_angle_deg(res.estimate.R, prior.R)
     res.ms = 1000 * (time.perf_counter() - t0)
     return res

@@ -3,7 +3,8 @@
 The glue ``transcamp eval --refine`` and ``transcamp localize --refine`` share: settings from
 the run's ``refine`` config section (defaults for runs trained before it existed) updated by
 ``overrides``, the training split of the run's dataset with its graph cache (prepared when
-missing: variants without a view graph never needed one), the map, then
+missing: variants without a view graph never needed one), the map, the retrieval fallback's
+poses (the nearest training image by the run's backbone embeddings), then
 :func:`~transcamp.refine.pipeline.refine_predictions`.
 """
 
@@ -20,7 +21,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.refine.cameras import require_intrinsics
 from transcamp.refine.map import SceneMap, build_map
-from transcamp.refine.pipeline import RefineReport, refine_predictions
+from transcamp.refine.pipeline import RefineReport, refine_predictions, retrieved_poses
 from transcamp.refine.settings import RefineSettings
 
 
@@ -48,25 +49,39 @@ def training_frames(run, data_index: int = 0) -> list:
     return load_section(sections[data_index]).split("train")
 
 
+def config_map(graph_cfg: dict, train_frames: Sequence, settings: RefineSettings, cache_dir: str | Path,
+               progress: bool = True) -> SceneMap:
+    """The map of ``train_frames`` with the features of ``graph_cfg`` (a config's ``graph``
+    section) in the graph cache under ``cache_dir``; built once, then read back."""
+    require_intrinsics(train_frames, "training")
+    cache = prepare_graph_cache(train_frames, cache_dir, graph_cfg, progress)
+    return build_map(train_frames, cache, settings, progress)
+
+
 def run_map(run, train_frames: Sequence, settings: RefineSettings, cache_dir: str | Path | None = None,
             progress: bool = True) -> SceneMap:
     """The map of the run's training views (built once per dataset and feature setting, then cached)."""
-    require_intrinsics(train_frames, "training")
-    cache = prepare_graph_cache(train_frames, run.cache_dir(cache_dir), run.config["graph"], progress)
-    return build_map(train_frames, cache, settings, progress)
+    return config_map(run.config["graph"], train_frames, settings, run.cache_dir(cache_dir), progress)
 
 
 def refine_run_predictions(run, frames: Sequence, q: np.ndarray, t: np.ndarray,
                            windows: Sequence[Sequence[int]] | None = None, query_cache=None,
                            cache_dir: str | Path | None = None, data_index: int = 0, overrides: dict | None = None,
                            progress: bool = True, train_frames: Sequence | None = None,
-                           ) -> tuple[np.ndarray, np.ndarray, RefineReport]:
+                           query_embeddings=None) -> tuple[np.ndarray, np.ndarray, RefineReport]:
     """Refine a run's predictions of ``frames``; ``query_cache`` holds their features (default:
-    the dataset's graph cache, prepared for ``frames`` with the run's graph settings)."""
+    the dataset's graph cache, prepared for ``frames`` with the run's graph settings),
+    ``query_embeddings [M,C]`` their backbone embeddings (default: from the run's cache)."""
     require_intrinsics(frames, "query")
     settings = run_settings(run, overrides)
     train_frames = training_frames(run, data_index) if train_frames is None else list(train_frames)
     smap = run_map(run, train_frames, settings, cache_dir, progress)
     if query_cache is None:
         query_cache = prepare_graph_cache(frames, run.cache_dir(cache_dir), run.config["graph"], progress)
-    return refine_predictions(frames, q, t, smap, query_cache, settings, windows, progress)
+    retrieved = None
+    if settings.retrieval_fallback and len(frames):
+        if query_embeddings is None:
+            query_embeddings = run.embeddings(frames, cache_dir=cache_dir, progress=progress)
+        retrieved = retrieved_poses(query_embeddings, run.embeddings(train_frames, cache_dir=cache_dir,
+                                                                     progress=progress), train_frames)
+    return refine_predictions(frames, q, t, smap, query_cache, settings, windows, progress, retrieved)

@@ -36,6 +36,8 @@ class RefineSettings:
     max_shift: float | None = _D["max_shift"]
     max_shift_extent: float = _D["max_shift_extent"]
     max_rotation_deg: float = _D["max_rotation_deg"]
+    reselect: int = _D["reselect"]
+    retrieval_fallback: bool = _D["retrieval_fallback"]
     window: bool = _D["window"]
     neighbour_views: bool = _D["neighbour_views"]
     window_adjust: str = _D["window_adjust"]
@@ -51,6 +53,8 @@ class RefineSettings:
             if getattr(self, key) < (2 if key == "min_track" else 1):
                 raise TransCampError(f"refine.{key} must be >= {2 if key == 'min_track' else 1}, "
                                      f"got {getattr(self, key)}")
+        if self.reselect < 0:
+            raise TransCampError(f"refine.reselect must be >= 0, got {self.reselect}")
         for key in ("map_max_error", "threshold", "max_shift_extent", "max_rotation_deg", "map_view_angle",
                     "view_angle", "window_max_change"):
             if not getattr(self, key) > 0:

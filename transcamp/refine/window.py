@@ -49,7 +49,7 @@ from transcamp.refine.map import SceneMap
 from transcamp.refine.settings import RefineSettings
 
 EPS = 1e-6
-POSED = ("absolute", "window", "neighbour", "rescued")
+POSED = ("absolute", "window", "retrieved", "neighbour", "rescued")
 NEIGHBOUR_TRIES = 2
 MAX_OBS, MAX_PAIR = 200, 150  # residuals per frame and per pair in the adjustment (evenly subsampled)
 
@@ -295,7 +295,7 @@ def _from_neighbour(j: int, queries: Sequence[Query], results: list[FrameResult]
     ``results[j]`` and says whether it succeeded."""
     q, res = queries[j], results[j]
     for label, q_n, t_n in _neighbour_priors(j, results, anchors):
-        r = refine_frame(Query(q.name, q.kp, q.K_image, q_n, t_n), smap, settings, match_kwargs, bound)
+        r = refine_frame(q.with_prior(q_n, t_n), smap, settings, match_kwargs, bound)
         if r.path != "absolute":
             continue
         res.path, res.reason = "neighbour", f"{res.reason}; views {label}"

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import signal
 import time
 from pathlib import Path
 
@@ -210,7 +211,8 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     pool = side = None
     if device == "cpu" and usable_cores() >= 2:
         with single_threaded_children():
-            pool = mp.get_context("spawn").Pool(1)
+            # Ctrl-C reaches the first process only, which then ends the pool
+            pool = mp.get_context("spawn").Pool(1, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
         side = pool.apply_async(_side_job, (configs["posenet"], str(out / "runs" / "posenet"), configs["transcamp"]))
         pool.close()
         print("[demo] train posenet, then the map of the training views: in a second process", flush=True)

@@ -86,6 +86,10 @@ def test_refine_stage_is_timed_on_a_capture(tmp_path, synth_scene):
     assert r["refined_share"] >= 0.75
     assert r["refined_median_error"]["translation"] < 0.2 * r["prior"]["median_error"]["translation"]
     assert set(r["target"]) >= {"value", "limit", "met"} and "refine on small" in refine_speed.format_refine(r)
+    assert r["settings"]["reselect"] == 2
+    off = refine_speed.measure_refine(str(spec), tmp_path, tmp_path / "cache", repeats=1, frames=2, progress=False,
+                                      refine_overrides={"reselect": 0})
+    assert off["settings"]["reselect"] == 0 and off["test_frames"] == 2
     missing = tmp_path / "missing.yaml"
     missing.write_text(spec.read_text().replace(f"root: {synth_scene}", "root: nowhere"))
     with pytest.raises(TransCampError, match="no folder .*nowhere.*--refine-capture none"):

@@ -46,8 +46,10 @@ def _median_errors(q, t, q_gt, t_gt) -> dict:
 
 
 def measure_refine(capture: str, data: Path, cache_root: Path, repeats: int = 3, frames: int | None = None,
-                   prior_m: float = 0.1, prior_deg: float = 5.0, seed: int = 0, progress: bool = True) -> dict:
-    """Time the refinement of the test frames of ``capture`` (see the module docstring)."""
+                   prior_m: float = 0.1, prior_deg: float = 5.0, seed: int = 0, progress: bool = True,
+                   refine_overrides: dict | None = None) -> dict:
+    """Time the refinement of the test frames of ``capture`` (see the module docstring);
+    ``refine_overrides`` replace keys of the capture's ``refine`` settings."""
     spec = load_spec(capture)
     root = Path(spec.root) if Path(spec.root).is_absolute() else Path(data) / spec.root
     if not root.is_dir():
@@ -58,7 +60,7 @@ def measure_refine(capture: str, data: Path, cache_root: Path, repeats: int = 3,
     train, test = ds.split("train"), ds.split("test")
     if frames:
         test = test[:frames]
-    settings = RefineSettings.from_config(cfg["refine"])
+    settings = RefineSettings.from_config({**cfg["refine"], **(refine_overrides or {})})
     g = cfg["graph"]
 
     def say(text: str) -> None:

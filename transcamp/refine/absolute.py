@@ -216,6 +216,15 @@ def _attempt(query: Query, smap: SceneMap, views: np.ndarray, settings: RefineSe
     return corr, est, mask
 
 
+def _record(res: FrameResult, smap: SceneMap, views: np.ndarray, corr: np.ndarray, est: View | None,
+            mask: np.ndarray) -> None:
+    """Store an attempt (its views, 2D-3D candidates, estimate and inliers) in ``res``."""
+    res.views = [smap.names[int(v)] for v in views]
+    res.corr, res.estimate, res.inlier_mask = corr, est, mask
+    res.matches, res.inliers = len(corr), int(mask.sum())
+    res.inlier_ratio = res.inliers / max(res.matches, 1)
+
+
 def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_kwargs: dict,
                  bound: float) -> FrameResult:
     """Refine one frame against the map; falls back to the prior (exactly) on any failure.
@@ -238,11 +247,8 @@ def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_k
         elif len(query.kp) == 0:
             res.reason = "no keypoints"
         else:
-            res.corr, est, mask = _attempt(query, smap, views, settings, match_kwargs, prior)
-            res.matches = len(res.corr)
-            res.inlier_mask, res.estimate = mask, est
-            res.inliers = int(mask.sum())
-            res.inlier_ratio = res.inliers / max(res.matches, 1)
+            corr, est, mask = _attempt(query, smap, views, settings, match_kwargs, prior)
+            _record(res, smap, views, corr, est, mask)
             res.reason = acceptance(est, prior, res.inliers, res.matches, bound, settings)
             if res.matches < 4:
                 res.reason = f"{res.matches} 2D-3D matches"
@@ -253,10 +259,8 @@ def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_k
                 corr, est, mask = _attempt(query, smap, again, settings, match_kwargs, res.estimate)
                 if acceptance(est, prior, int(mask.sum()), len(corr), bound, settings):
                     break
-                views, res.views = again, [smap.names[int(v)] for v in again]
-                res.corr, res.estimate, res.inlier_mask = corr, est, mask
-                res.matches, res.inliers = len(corr), int(mask.sum())
-                res.inlier_ratio = res.inliers / max(res.matches, 1)
+                views = again
+                _record(res, smap, views, corr, est, mask)
             if not res.reason:
                 res.path = "absolute"
                 res.q, res.t = pose_of(res.estimate)
@@ -264,3 +268,16 @@ def refine_frame(query: Query, smap: SceneMap, settings: RefineSettings, match_k
                 res.rotation_deg = rotation_angle_deg(res.estimate.R, prior.R)
     res.ms = 1000 * (time.perf_counter() - t0)
     return res
+
+
+def refine_from(query: Query, q: np.ndarray, t: np.ndarray, smap: SceneMap, settings: RefineSettings,
+                match_kwargs: dict, bound: float) -> FrameResult | None:
+    """:func:`refine_frame` of ``query`` from a stand-in prior ``(q, t)`` (a localized neighbour's
+    or a retrieved training image's pose), accepted by the same criteria against it; None when
+    rejected. ``shift`` and ``rotation_deg`` are measured from the query's own prior."""
+    r = refine_frame(query.with_prior(q, t), smap, settings, match_kwargs, bound)
+    if r.path != "absolute":
+        return None
+    r.shift = float(np.linalg.norm(r.t - query.t))
+    r.rotation_deg = rotation_angle_deg(r.estimate.R, query.prior.R)
+    return r

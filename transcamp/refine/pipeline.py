@@ -27,8 +27,8 @@ from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache
 from transcamp.io import write_atomic_text
 from transcamp.model.retrieval import RetrievalLocalizer
-from transcamp.refine.absolute import FrameResult, Query, max_shift, refine_frame
-from transcamp.refine.cameras import distortion_of, require_intrinsics, rotation_angle_deg, undistorted
+from transcamp.refine.absolute import FrameResult, Query, max_shift, refine_frame, refine_from
+from transcamp.refine.cameras import distortion_of, require_intrinsics, undistorted
 from transcamp.refine.map import SceneMap
 from transcamp.refine.settings import RefineSettings
 from transcamp.refine.window import refine_window
@@ -120,12 +120,10 @@ def _from_retrieved(query: Query, res: FrameResult, q_r: np.ndarray, t_r: np.nda
                     settings: RefineSettings, match_kwargs: dict, bound: float) -> FrameResult:
     """Per-frame PnP of a frame rejected from its prior, from the views around its retrieved
     training image (accepted by the same criteria, with that image's pose as the prior)."""
-    r = refine_frame(query.with_prior(q_r, t_r), smap, settings, match_kwargs, bound)
-    if r.path != "absolute":
+    r = refine_from(query, q_r, t_r, smap, settings, match_kwargs, bound)
+    if r is None:
         return res
     r.path, r.reason = "retrieved", f"{res.reason}; views around the retrieved training image"
-    r.shift = float(np.linalg.norm(r.t - query.t))
-    r.rotation_deg = rotation_angle_deg(r.estimate.R, query.prior.R)
     return r
 
 

@@ -42,7 +42,7 @@ from transcamp.refine.absolute import (
     pose_of,
     pose_to_poselib,
     poselib_module,
-    refine_frame,
+    refine_from,
 )
 from transcamp.refine.cameras import View, camera_dict, rotation_angle_deg
 from transcamp.refine.map import SceneMap
@@ -295,14 +295,13 @@ def _from_neighbour(j: int, queries: Sequence[Query], results: list[FrameResult]
     ``results[j]`` and says whether it succeeded."""
     q, res = queries[j], results[j]
     for label, q_n, t_n in _neighbour_priors(j, results, anchors):
-        r = refine_frame(q.with_prior(q_n, t_n), smap, settings, match_kwargs, bound)
-        if r.path != "absolute":
+        r = refine_from(q, q_n, t_n, smap, settings, match_kwargs, bound)
+        if r is None:
             continue
         res.path, res.reason = "neighbour", f"{res.reason}; views {label}"
         res.q, res.t, res.corr, res.inlier_mask, res.estimate = r.q, r.t, r.corr, r.inlier_mask, r.estimate
         res.matches, res.inliers, res.inlier_ratio, res.views = r.matches, r.inliers, r.inlier_ratio, r.views
-        res.shift = float(np.linalg.norm(res.t - q.t))
-        res.rotation_deg = rotation_angle_deg(r.estimate.R, q.prior.R)
+        res.shift, res.rotation_deg = r.shift, r.rotation_deg
         return True
     return False
 

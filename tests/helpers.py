@@ -23,7 +23,8 @@ def tiny_overrides(root: Path, cache: Path, *extra: str, steps: int = 6) -> list
             "backbone.short_side=128", "graph.long_side=200", "model.hidden_dim=16", "model.heads=2",
             "model.mpnn_layers=1", "model.graph_layers=1", "model.temporal_layers=1", "train.batch=2",
             f"train.steps={steps}", "train.eval_every=1000", "train.checkpoint_every=1000", "train.log_every=1",
-            "train.device=cpu", "backbone.augment_copies=0", *extra]
+            "train.device=cpu", "backbone.augment_copies=0", "model.anchor=none", "model.anchor_geometry=false",
+            *extra]
 
 
 def assert_localize_matches_eval(run_dir: Path, scene: Path, tmp_path: Path) -> None:
@@ -39,12 +40,13 @@ def assert_localize_matches_eval(run_dir: Path, scene: Path, tmp_path: Path) -> 
     np.testing.assert_allclose(table.q, ev.q, atol=1e-4)
 
 
-def tiny_run(tmp_path_factory, scene: Path, variant: str = "transcamp") -> Path:
-    """A few-step run on the synthetic test scene, trained once per session and variant."""
+def tiny_run(tmp_path_factory, scene: Path, variant: str = "transcamp", *extra: str, label: str | None = None) -> Path:
+    """A few-step run on the synthetic test scene, trained once per session and variant (or ``label``,
+    for a run with ``extra`` overrides)."""
     base = tmp_path_factory.getbasetemp() / "tiny-runs"
-    run_dir = base / variant
+    run_dir = base / (label or variant)
     if not (run_dir / "checkpoint.pt").is_file():
-        cfg = load_config("synth", tiny_overrides(scene, base / "cache", f"model.variant={variant}", steps=8))
+        cfg = load_config("synth", tiny_overrides(scene, base / "cache", f"model.variant={variant}", *extra, steps=8))
         train(cfg, run_dir, progress=False)
     return run_dir
 

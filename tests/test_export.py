@@ -16,6 +16,7 @@ from transcamp.export import (
     build_exportable,
     example_inputs,
     export_run,
+    feed,
     input_names,
     load_exported,
     reference_outputs,
@@ -65,9 +66,40 @@ def test_export_matches_pytorch(run_dir, tmp_path, fmt, capsys):
     assert att.shape == batch["adj"].shape
 
     other = example_inputs(3, 6, load_run(run_dir).feature_dim, 32, seed=7)
-    ref = reference_outputs(build_exportable(load_run(run_dir)), other)
-    for r, g in zip(ref[:2], fn(*other)[:2]):
+    net = build_exportable(load_run(run_dir))
+    ref = reference_outputs(net, other)
+    for r, g in zip(ref[:2], fn(*feed(other, net))[:2]):
         np.testing.assert_allclose(g, r, atol=ATOL)
+
+
+@pytest.mark.parametrize("geometry", [False, True])
+def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, capsys, geometry):
+    """Anchors without geometry: the bank is inside and the exported network retrieves them itself.
+    With geometry (synth.yaml's default) the anchors and their geometry are two more inputs,
+    and the file names the training frames the indices point to."""
+    run = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval", "train.anchor_exclude=1",
+                   "model.anchor_votes=2", f"model.anchor_geometry={str(geometry).lower()}",
+                   label=f"anchored-{geometry}")
+    out = tmp_path / "anchored.onnx"
+    assert cli.main(["export", "--run", str(run), "--format", "onnx", "--out", str(out)]) == 0
+    capsys.readouterr()
+    fn = load_exported(out)
+    loaded = load_run(run)
+    net = build_exportable(loaded)
+    other = example_inputs(2, 5, loaded.feature_dim, 32, seed=3, bank=int(loaded.model.anchor_feat.shape[0]), votes=2)
+    names = input_names(net.uses_corr, False, net.uses_anchors)
+    assert ("anchor_index" in names) == geometry and len(feed(other, net)) == len(names)
+    ref = reference_outputs(net, other)
+    for r, g in zip(ref[:2], fn(*feed(other, net))[:2]):
+        np.testing.assert_allclose(g, r, atol=ATOL)
+    if geometry:   # another geometry moves the poses: the input is read
+        moved = list(other)
+        moved[-1] = moved[-1].flip(-2)
+        assert not np.allclose(fn(*feed(moved, net))[1], ref[1], atol=1e-3)
+        import onnx
+
+        meta = json.loads({p.key: p.value for p in onnx.load(str(out)).metadata_props}["transcamp"])
+        assert meta["anchors"]["votes"] == 2 and len(meta["anchors"]["training_frames"]) == meta["anchors"]["bank"]
 
 
 def test_export_metadata_and_posenet(tmp_path_factory, synth_scene, tmp_path):

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from helpers import assert_localize_matches_eval, tiny_run
 
 from transcamp import cli
@@ -61,6 +62,17 @@ def test_folder_unordered_and_sequential(run_dir, query_folder, synth_scene, tmp
 
 def test_sequential_with_intrinsics_matches_eval(run_dir, synth_scene, tmp_path):
     """Same windows, graphs and features as `transcamp eval` on the test split -> same poses."""
+    assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
+
+
+def test_anchor_geometry_run_localizes_as_it_evaluates(tmp_path_factory, synth_scene, tmp_path):
+    """A run that matches each image with its anchors (model.anchor_geometry): localize, whose
+    images come from another folder and cache, gives eval's poses."""
+    run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
+                       "model.anchor_geometry=true", "model.anchor_frame=camera", "train.anchor_exclude=1",
+                       label="anchor-geometry")
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["model_config"]["anchor_geometry"] is True
     assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
 
 

@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from transcamp.anchors import NO_GEOMETRY
 from transcamp.graph.viewgraph import collate, empty_graph
 
 
@@ -72,12 +73,23 @@ def to_device(batch: dict, device: torch.device | str) -> dict:
 
 
 
+def pad_nodes(rows: Sequence[torch.Tensor], shape: tuple, fill=None) -> torch.Tensor:
+    """Per-window ``[n_b, ...]`` tensors padded to ``[B, N, ...]`` (zeros, or the row ``fill``)."""
+    out = torch.zeros(tuple(shape) + tuple(rows[0].shape[1:]), dtype=rows[0].dtype)
+    if fill is not None:
+        out[:] = torch.as_tensor(fill, dtype=out.dtype)
+    for b, r in enumerate(rows):
+        out[b, : r.shape[0]] = r
+    return out
+
+
 def batch_from_items(parts: list, items) -> tuple[dict, list[list[str]]]:
     """The training batch of sampler items and, per window, its frame names.
 
-    Nodes carry cached features, or images when the backbone is fine-tuned."""
-    frames, graphs, feats, norms = [], [], [], []
-    for p, w, sel in items:
+    Nodes carry cached features, or images when the backbone is fine-tuned; with anchor picks the
+    batch has ``anchor_index [B,N]``, each node's anchor among the training frames (padding: 0)."""
+    frames, graphs, feats, norms, anchors, geometry = [], [], [], [], [], []
+    for p, w, sel, pick in items:
         part = parts[p]
         win = [part.train[i] for i in w]
         frames.append(win)
@@ -87,5 +99,14 @@ def batch_from_items(parts: list, items) -> tuple[dict, list[list[str]]]:
         else:
             feats.append(part.train_feats[torch.as_tensor(sel), torch.as_tensor(w)])
         norms.append(part.normalizer)
-    return assemble_batch(frames, graphs, feats, norms), [[f.name for f in win] for win in frames]
+        if pick is not None:
+            anchors.append(torch.as_tensor(part.anchors[w, pick], dtype=torch.long))
+            if part.anchor_geometry is not None:
+                geometry.append(torch.as_tensor(part.anchor_geometry[w, pick]))
+    batch = assemble_batch(frames, graphs, feats, norms)
+    if anchors:
+        batch["anchor_index"] = pad_nodes(anchors, batch["node_mask"].shape)
+    if geometry:
+        batch["anchor_geom"] = pad_nodes(geometry, batch["node_mask"].shape, NO_GEOMETRY)
+    return batch, [[f.name for f in win] for win in frames]
 

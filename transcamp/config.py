@@ -110,6 +110,8 @@ DEFAULTS: dict[str, Any] = {
         "loader_workers": None,     # processes building training batches (null: 1 when fine-tuning on >= 2 cores)
         "ema": None,                # decay of an exponential moving average of the weights (null: none)
         "reverse_windows": 0.0,     # probability that a training window is given in reverse time order
+        "anchor_topk": 8,           # model.anchor: a training node's anchor is drawn from its topk candidates ...
+        "anchor_exclude": 5,        # ... leaving out the frames of its own walk this many positions around it
     },
     # geometric refinement of predicted poses against a map of the training views (docs/refine.md);
     # pixel thresholds are in feature-image pixels (graph.long_side)
@@ -381,6 +383,9 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
         need(0 < cfg["train"]["ema"] < 1, "train.ema", f"the EMA decay must be in (0, 1), got {cfg['train']['ema']!r}")
     for key in ("window", "skip"):
         number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
+    number("train.anchor_topk", cfg["train"]["anchor_topk"], positive=True, integer=True)
+    number("train.anchor_exclude", cfg["train"]["anchor_exclude"], integer=True)
+    need(cfg["train"]["anchor_exclude"] >= 0, "train.anchor_exclude", "must be >= 0")
     number("backbone.augment_copies", cfg["backbone"]["augment_copies"], integer=True)
     need(cfg["backbone"]["freeze"] in FREEZE_MODES, "backbone.freeze",
          f"unknown freeze mode {cfg['backbone']['freeze']!r} (one of {', '.join(FREEZE_MODES)})")

@@ -75,6 +75,8 @@ class Part:
     copies: int = 1             # versions of each training frame: plain + augmented copies
     images: Any = None          # FrameImages when the backbone trains (fine-tuning)
     validation: bool = False    # ``test`` holds out training frames (data.holdout_every), not the test split
+    anchors: Any = None         # [M, K] anchor candidates of each training frame (model.anchor; anchors.py)
+    anchor_geometry: Any = None  # [M, K, 8] their two-view geometry (model.anchor_geometry)
 
 
 

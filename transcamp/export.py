@@ -42,6 +42,7 @@ from transcamp.runs import load_run
 FORMATS = ("torchscript", "onnx")
 GRAPH_INPUTS = ["node_mask", "adj", "edge_mask", "rel_init", "order"]
 CORR_INPUTS = ["corr", "corr_mask"]
+ANCHOR_INPUTS = ["anchor_index", "anchor_geom"]
 OUTPUTS = ["q", "t", "attention"]
 ATOL = 1e-4
 
@@ -50,10 +51,11 @@ class ExportedNetwork(nn.Module):
     """Tensor-in/tensor-out wrapper of a TransCamP network (world-unit translations)."""
 
     def __init__(self, model: nn.Module, mean: np.ndarray, scale: float, uses_corr: bool,
-                 backbone: nn.Module | None = None, image_mean=None, image_std=None):
+                 backbone: nn.Module | None = None, image_mean=None, image_std=None, uses_anchors: bool = False):
         super().__init__()
         self.model = model
         self.uses_corr = uses_corr
+        self.uses_anchors = uses_anchors
         self.backbone = backbone
         self.register_buffer("t_mean", torch.as_tensor(np.asarray(mean, np.float32)))
         self.register_buffer("t_scale", torch.tensor(float(scale), dtype=torch.float32))
@@ -63,8 +65,9 @@ class ExportedNetwork(nn.Module):
         self.register_buffer("image_std", torch.as_tensor(isd).reshape(1, 3, 1, 1))
 
     def forward(self, x: torch.Tensor, node_mask: torch.Tensor, adj: torch.Tensor, edge_mask: torch.Tensor,
-                rel_init: torch.Tensor, order: torch.Tensor, corr: torch.Tensor,
-                corr_mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                rel_init: torch.Tensor, order: torch.Tensor, corr: torch.Tensor, corr_mask: torch.Tensor,
+                anchor_index: torch.Tensor, anchor_geom: torch.Tensor
+                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         backbone = self.backbone
         if backbone is not None:
             B, N = x.shape[0], x.shape[1]
@@ -76,6 +79,9 @@ class ExportedNetwork(nn.Module):
         if self.uses_corr:
             batch["corr"] = corr
             batch["corr_mask"] = corr_mask
+        if self.uses_anchors:
+            batch["anchor_index"] = anchor_index
+            batch["anchor_geom"] = anchor_geom
         out = self.model(batch)
         t = out["t"] * self.t_scale + self.t_mean
         t = t * node_mask.unsqueeze(-1).to(t.dtype)
@@ -87,13 +93,27 @@ def model_uses_corr(model: nn.Module) -> bool:
     return getattr(model, "corr_enc", None) is not None
 
 
-def input_names(uses_corr: bool, with_backbone: bool) -> List[str]:
-    return ["images" if with_backbone else "features"] + GRAPH_INPUTS + (CORR_INPUTS if uses_corr else [])
+def model_uses_anchors(model: nn.Module) -> bool:
+    """Whether the network takes its anchors and their geometry as inputs (``model.anchor_geometry``)."""
+    return bool(getattr(model, "anchor_geometry", False))
+
+
+def input_names(uses_corr: bool, with_backbone: bool, uses_anchors: bool = False) -> List[str]:
+    return (["images" if with_backbone else "features"] + GRAPH_INPUTS + (CORR_INPUTS if uses_corr else [])
+            + (ANCHOR_INPUTS if uses_anchors else []))
+
+
+def feed(inputs: List[torch.Tensor], net: "ExportedNetwork") -> List[torch.Tensor]:
+    """The inputs of :func:`example_inputs` that the exported ``net`` takes, in its order."""
+    full = dict(zip(["x"] + GRAPH_INPUTS + CORR_INPUTS + ANCHOR_INPUTS, inputs))
+    names = ["x"] + GRAPH_INPUTS + (CORR_INPUTS if net.uses_corr else []) + (ANCHOR_INPUTS if net.uses_anchors else [])
+    return [full[n] for n in names]
 
 
 def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
-                   image_size: Tuple[int, int] | None = None) -> List[torch.Tensor]:
-    """A deterministic random batch: symmetric random edges, last window padded by two nodes."""
+                   image_size: Tuple[int, int] | None = None, bank: int = 1, votes: int = 1) -> List[torch.Tensor]:
+    """A deterministic random batch: symmetric random edges, last window padded by two nodes; each
+    node's ``votes`` anchors among ``bank`` training frames, with random two-view geometry."""
     g = torch.Generator().manual_seed(seed)
     sizes = [N] + [max(1, N - 2)] * (B - 1)
     node_mask = torch.zeros(B, N, dtype=torch.bool)
@@ -118,7 +138,12 @@ def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
         x = torch.rand(B, N, 3, h, w, generator=g) * 255
     else:
         x = torch.randn(B, N, feature_dim, generator=g)
-    return [x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask]
+    anchor_index = torch.randint(0, max(1, bank), (B, N, votes), generator=g)
+    turn = 0.1 * torch.randn(B, N, votes, 4, generator=g)
+    q_rel = nn.functional.normalize(torch.tensor([1.0, 0, 0, 0]) + turn, dim=-1)
+    direction = nn.functional.normalize(torch.randn(B, N, votes, 3, generator=g), dim=-1)
+    anchor_geom = torch.cat((q_rel, direction, torch.rand(B, N, votes, 1, generator=g)), -1)
+    return [x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask, anchor_index, anchor_geom]
 
 
 def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
@@ -145,7 +170,15 @@ def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
         norm = ImageNormalizer.for_backbone(bb["name"])
         image_mean, image_std = norm.mean, norm.std
     return ExportedNetwork(model, run.normalizer.mean, run.normalizer.scale, model_uses_corr(model), backbone,
-                           image_mean, image_std).eval()
+                           image_mean, image_std, model_uses_anchors(model)).eval()
+
+
+def _anchor_shape(run) -> dict:
+    """Bank size and votes of an anchored run (1 and 1 otherwise): what its anchor inputs index."""
+    model = run.model
+    if not getattr(model, "anchored", False):
+        return {"bank": 1, "votes": 1}
+    return {"bank": int(model.anchor_feat.shape[0]), "votes": int(model.anchor_votes)}
 
 
 def _corr_size(run) -> int:
@@ -153,8 +186,12 @@ def _corr_size(run) -> int:
 
 
 def _metadata(run, net: ExportedNetwork, fmt: str, with_backbone: bool) -> dict:
-    names = input_names(net.uses_corr, with_backbone)
-    return {"run": str(run.run_dir), "variant": run.variant, "step": run.step, "format": fmt,
+    names = input_names(net.uses_corr, with_backbone, net.uses_anchors)
+    anchors = {}
+    if net.uses_anchors:  # what the caller must supply: anchors into the training split, matched two-view
+        anchors = {"anchors": {**_anchor_shape(run), "geometry": "qw qx qy qz dx dy dz m of match(anchor, node)",
+                               "training_frames": [f.name for f in run.training_frames()]}}
+    return {**anchors, "run": str(run.run_dir), "variant": run.variant, "step": run.step, "format": fmt,
             "inputs": names, "outputs": OUTPUTS, "feature_dim": run.feature_dim,
             "corr_per_edge": _corr_size(run), "window": run.window_size,
             "backbone": run.config["backbone"]["name"] if with_backbone else None,
@@ -172,8 +209,8 @@ def export_torchscript(net: ExportedNetwork, inputs: List[torch.Tensor], path: P
     """Script the wrapper (dynamic shapes); fall back to tracing and say why. Returns the method."""
     method = "script"
     warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
-    target = net if net.uses_corr else _WithoutCorr(net)
-    args = tuple(inputs) if net.uses_corr else tuple(inputs[:6])
+    target = _exported_module(net)
+    args = tuple(feed(inputs, net))
     try:
         module = torch.jit.script(target)
     except Exception as exc:  # noqa: BLE001 - any scripting failure falls back to tracing
@@ -239,11 +276,11 @@ def onnx_ready(net: ExportedNetwork) -> tuple[ExportedNetwork, int]:
 def export_onnx(net: ExportedNetwork, inputs: List[torch.Tensor], path: Path, meta: dict, opset: int = 17) -> None:
     """ONNX with dynamic ``B`` and ``N`` (TorchScript-based exporter; no onnxscript needed)."""
     names = meta["inputs"]
-    args = tuple(inputs[: len(names)]) if net.uses_corr else tuple(inputs[:6])
+    args = tuple(feed(inputs, net))
     net, swapped = onnx_ready(net)
     if swapped:
         meta["onnx_rewrites_mha"] = f"{swapped} nn.MultiheadAttention module(s) exported with dynamic reshapes"
-    wrapped = _WithoutCorr(net) if not net.uses_corr else net
+    wrapped = _exported_module(net)
     axes = {}
     for name in names:
         axes[name] = {0: "B", 1: "N"}
@@ -305,7 +342,7 @@ def fix_bool_eyelike(proto) -> int:
 
 
 class _WithoutCorr(nn.Module):
-    """The wrapper without the ``corr`` inputs, for models that do not read them."""
+    """The wrapper without the ``corr`` and anchor inputs, for models that read neither."""
 
     def __init__(self, net: ExportedNetwork):
         super().__init__()
@@ -313,7 +350,38 @@ class _WithoutCorr(nn.Module):
 
     def forward(self, x, node_mask, adj, edge_mask, rel_init, order):
         return self.net(x, node_mask, adj, edge_mask, rel_init, order, torch.zeros(0),
-                        torch.zeros(0, dtype=torch.bool))
+                        torch.zeros(0, dtype=torch.bool), torch.zeros(0, dtype=torch.long), torch.zeros(0))
+
+
+class _WithoutAnchors(nn.Module):
+    """The wrapper without the anchor inputs (a model that reads correspondences, not anchors)."""
+
+    def __init__(self, net: ExportedNetwork):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask):
+        return self.net(x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask,
+                        torch.zeros(0, dtype=torch.long), torch.zeros(0))
+
+
+class _AnchorsWithoutCorr(nn.Module):
+    """The wrapper without the ``corr`` inputs, for a model that reads its anchors."""
+
+    def __init__(self, net: ExportedNetwork):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x, node_mask, adj, edge_mask, rel_init, order, anchor_index, anchor_geom):
+        return self.net(x, node_mask, adj, edge_mask, rel_init, order, torch.zeros(0),
+                        torch.zeros(0, dtype=torch.bool), anchor_index, anchor_geom)
+
+
+def _exported_module(net: ExportedNetwork) -> nn.Module:
+    """``net`` with exactly the inputs it reads (:func:`input_names`)."""
+    if net.uses_corr:
+        return net if net.uses_anchors else _WithoutAnchors(net)
+    return _AnchorsWithoutCorr(net) if net.uses_anchors else _WithoutCorr(net)
 
 
 def load_exported(path: str | Path):
@@ -351,10 +419,10 @@ def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int,
     fn = load_exported(path)
     worst = 0.0
     for k, (B, N) in enumerate(shapes):
-        inputs = example_inputs(B, N, meta["feature_dim"], meta["corr_per_edge"], seed=k + 1, image_size=image_size)
-        feed = inputs if net.uses_corr else inputs[:6]
+        inputs = example_inputs(B, N, meta["feature_dim"], meta["corr_per_edge"], seed=k + 1, image_size=image_size,
+                                **{k_: v for k_, v in meta.get("anchors", {}).items() if k_ in ("bank", "votes")})
         ref = reference_outputs(net, inputs)
-        got = fn(*feed)
+        got = fn(*feed(inputs, net))
         for r, g_ in zip(ref[:2], got[:2]):
             if r.shape != g_.shape:
                 raise TransCampError(f"{path}: exported output shape {g_.shape} differs from PyTorch {r.shape} "
@@ -374,7 +442,7 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bo
     meta = _metadata(run, net, fmt, with_backbone)
     size = image_size if with_backbone else None
     N = max(2, run.window_size)
-    inputs = example_inputs(2, N, run.feature_dim, _corr_size(run), seed=0, image_size=size)
+    inputs = example_inputs(2, N, run.feature_dim, _corr_size(run), seed=0, image_size=size, **_anchor_shape(run))
     out = Path(out)
     if fmt == "torchscript":
         export_torchscript(net, inputs, out, meta)

@@ -251,7 +251,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
                                         pairs=window_pairs(frames, windows), summary=False)
         q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
-                                      progress=progress, unordered=not sequential, images=run.image_source())
+                                      progress=progress, unordered=not sequential, images=run.image_source(),
+                                      anchors=run.anchors(frames, emb, cache_root, progress))
         q_raw, t_raw = q, t
         if refine:
             queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from transcamp.batch import make_batch, to_device
+from transcamp.anchors import NO_GEOMETRY
+from transcamp.batch import make_batch, pad_nodes, to_device
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import canonical
 from transcamp.poses import quat_canonical, quat_normalize
@@ -55,7 +56,7 @@ def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tup
 def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tensor, normalizer,
                    window_size: int, skip: int = 1, device: str | torch.device = "cpu",
                    batch_windows: int = 8, progress: bool = False,
-                   unordered: bool = False, images=None) -> tuple[np.ndarray, np.ndarray, dict]:
+                   unordered: bool = False, images=None, anchors=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Predict the pose of every frame exactly once.
 
     ``embeddings [M,C]`` aligned with ``frames``; ``graph_cache`` a ``prepare.GraphCache`` holding
@@ -67,6 +68,8 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
     each frame and its most similar frames (``neighbour_windows``) instead of capture order.
     ``images`` (a ``preprocess.FrameImages``) feeds images instead of ``embeddings`` to a model
     with a fine-tuned backbone of its own; ``embeddings`` then only order unordered windows.
+    ``anchors`` (``anchors.query_anchors``: ``(index [M,k], geometry [M,k,8])``) gives each frame its
+    anchors, for a model that reads their two-view geometry (``model.anchor_geometry``).
     """
     frames = list(frames)
     if not frames:
@@ -78,6 +81,11 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
     if getattr(model, "backbone", None) is not None and images is None:
         raise TransCampError("predict_frames: this model fine-tuned its backbone and needs the frames' images "
                              "(images=FrameImages(...), e.g. data.image_source(config))")
+    if getattr(model, "anchor_geometry", False) and anchors is None:
+        raise TransCampError("predict_frames: this model reads its anchors' two-view geometry: pass "
+                             "anchors=anchors.query_anchors(...)")
+    if anchors is not None and (anchors[0].shape[0] != len(frames) or anchors[1].shape[:2] != anchors[0].shape):
+        raise TransCampError(f"predict_frames: anchors for {anchors[0].shape[0]} frames, expected {len(frames)}")
     device = torch.device(device)
     windows, keep = inference_windows(frames, window_size, skip, embeddings, unordered)
     M = len(frames)
@@ -96,7 +104,11 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
         for start in starts:
             chunk = windows[start:start + batch_windows]
             feats = [images([frames[i] for i in w]) if images is not None else embeddings[w] for w in chunk]
-            batch = to_device(make_batch(frames, chunk, graph_cache, feats), device)
+            batch = make_batch(frames, chunk, graph_cache, feats)
+            if anchors is not None:
+                batch["anchor_index"] = pad_nodes([anchors[0][w] for w in chunk], batch["node_mask"].shape)
+                batch["anchor_geom"] = pad_nodes([anchors[1][w] for w in chunk], batch["node_mask"].shape, NO_GEOMETRY)
+            batch = to_device(batch, device)
             out = model(batch)
             q = out["q"].float().cpu().numpy()
             world = "t_world" in out

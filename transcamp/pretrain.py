@@ -51,8 +51,13 @@ def render_rooms(out: Path, rooms: int, first_seed: int, sequences: int, frames:
 
 
 def pretrain_config(config: str, overrides: list[str], roots: list[Path], cache: Path) -> dict:
-    """``config`` plus ``overrides`` with ``data`` replaced by the rooms (7Scenes layout)."""
+    """``config`` plus ``overrides`` with ``data`` replaced by the rooms (7Scenes layout).
+
+    Without anchors (``model.anchor: none``): an anchor bank holds one scene's training frames, so
+    the scene trained afterwards takes these weights with ``--set model.anchor=none`` too."""
     cfg = load_config(config, overrides)
+    if cfg["model"].get("anchor", "none") != "none":  # anchors belong to one scene's training frames
+        cfg = load_config(cfg, ["model.anchor=none", "model.anchor_geometry=false"])
     cfg["data"] = [{"format": "7scenes", "root": str(r.absolute())} for r in roots]
     cfg = load_config(cfg, [f"cache.dir={cache.absolute()}"])
     steps = int(cfg["train"]["steps"])
@@ -68,6 +73,9 @@ def pretrain(out: str | Path, rooms: int, config: str = "synth", overrides: list
     rendered = time.perf_counter() - start
     cfg = pretrain_config(config, list(overrides or []), roots, out / "cache")
     run_dir = out / "run"
+    no_anchor = " --set model.anchor=none --set model.anchor_geometry=false"
+    if progress:
+        print(f"pretrain: without anchors (one scene's training frames each); fine-tune with{no_anchor}", flush=True)
     done = checkpoint_step(run_dir)
     steps = int(cfg["train"]["steps"])
     if done >= steps:
@@ -83,7 +91,7 @@ def pretrain(out: str | Path, rooms: int, config: str = "synth", overrides: list
                "train_frames": rooms * (sequences - 1) * frames, "steps": steps, "run": str(run_dir),
                "training": action,
                "seconds": {"render": round(rendered, 1), "total": round(time.perf_counter() - start, 1)},
-               "init_from": f"transcamp train --init-from {run_dir} ..."}
+               "init_from": f"transcamp train --init-from {run_dir}{no_anchor} ..."}
     (out / "pretrain.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -18,8 +18,10 @@ import numpy as np
 import torch
 import yaml
 
-from transcamp.config import cache_root, needs_graph, window_size
+from transcamp.anchors import query_anchors
+from transcamp.config import cache_root, data_sections, needs_graph, window_size
 from transcamp.data import embed, image_source
+from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
@@ -163,6 +165,21 @@ class Run:
         return prepare_graph_cache(frames, self.cache_dir(cache_dir), self.config["graph"], progress=progress,
                                    pairs=pairs)
 
+    def training_frames(self, data_index: int = 0) -> list:
+        """The training split of the run's dataset ``data[data_index]`` (read from disk)."""
+        sections = data_sections(self.config)
+        if not 0 <= data_index < len(sections):
+            raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s)")
+        return load_section(sections[data_index]).split("train")
+
+    def anchors(self, frames: Sequence, embeddings: torch.Tensor, cache_dir=None, progress: bool = True):
+        """``predict_frames(anchors=)`` for a model that matches its anchors (``model.anchor_geometry``;
+        the run's training images are read from its dataset), else None."""
+        if not getattr(self.model, "anchor_geometry", False):
+            return None
+        return query_anchors(self.model, frames, embeddings, self.training_frames(), self.cache_dir(cache_dir),
+                             self.config["graph"], progress)
+
     def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
                 progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
         """Embeddings + graph (from the run's caches) + :func:`predict_frames` in one call.
@@ -175,7 +192,8 @@ class Run:
         model = self.model.to(device)
         return predict_frames(model, frames, graph, emb, normalizer if normalizer is not None else self.normalizer,
                               self.window_size, self.skip if skip is None else int(skip), device, progress=progress,
-                              unordered=self.unordered, images=self.image_source())
+                              unordered=self.unordered, images=self.image_source(),
+                              anchors=self.anchors(frames, emb, cache_dir, progress))
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu", option: str = "--run") -> Run:

@@ -18,7 +18,7 @@ def _windows(reverse, steps=30, state=None, size=5):
     s = WindowSampler([_part()], size=size, skip=1, batch=2, seed=4, reverse=reverse)
     if state:
         s.load_state_dict(state)
-    return [w for _ in range(steps) for _, w, _ in s.next_batch()], s.state_dict()
+    return [w for _ in range(steps) for _, w, *_ in s.next_batch()], s.state_dict()
 
 
 def test_reverse_windows_flip_about_the_given_share():

@@ -131,6 +131,26 @@ def test_resume_is_exact(scene, tmp_path, ema):
     assert header.startswith("step,epoch,lr,loss")
 
 
+def test_anchored_run_resumes_exactly_and_predicts_from_its_bank(scene, tmp_path):
+    from transcamp.evaluate import evaluate_run
+
+    root, cache = scene
+    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=4", "model.anchor=retrieval",
+                                              "train.anchor_exclude=1", "train.anchor_topk=2"))
+    full = train(cfg, tmp_path / "full", progress=False)
+    train(cfg, tmp_path / "cut", max_steps=2, progress=False)
+    resumed = train(load_config(tmp_path / "cut" / "config.yaml"), tmp_path / "cut", resume=True, progress=False)
+    assert state_equal(full.model.state_dict(), resumed.model.state_dict())
+    parts = load_parts(cfg, cache_root(cfg), "cpu", False)
+    ckpt = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
+    assert torch.equal(ckpt["model"]["anchor_feat"], parts[0].train_feats[0].float())
+    assert ckpt["model"]["anchor_pose"].shape == (len(parts[0].train), 7)
+    ev = evaluate_run(tmp_path / "full", out_dir=tmp_path / "eval", device="cpu", graph_plot=False, progress=False)
+    assert np.isfinite(ev.t).all() and len(ev.names) == len(parts[0].test)
+    with pytest.raises(TransCampError, match="anchor_exclude"):
+        load_config("synth", tiny_overrides(root, cache, "train.anchor_exclude=-1"))
+
+
 def test_run_folder_guards(scene, tmp_path):
     root, cache = scene
     cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=1"))

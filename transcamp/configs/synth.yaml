@@ -5,8 +5,9 @@
 # Chosen on the synthetic scene (seeds 0-2, 4 x 100 frames, held-out sequence 4; see
 # docs/training.md "Synthetic-scene settings"): two-view edge initialisation, and regularisation
 # for a 300-frame training set (weight decay, dropout, augmented feature copies). Reversed
-# training windows were chosen on validation walks (docs/training.md, "Levers on the synthetic
-# scene").
+# training windows and anchors (each node starts from its most similar training frame, matched
+# with it two-view) were chosen on validation walks (docs/training.md, "Levers on the synthetic
+# scene", "Anchors").
 data:
   format: 7scenes
   root: data/synth
@@ -29,6 +30,9 @@ model:
   graph_layers: 2
   temporal_layers: 1
   dropout: 0.2        # the paper trains without dropout on far more data; 300 frames overfit
+  anchor: retrieval   # pose parts start at the pose of the most similar training frame ...
+  anchor_geometry: true  # ... turned by the two-view rotation of the pair, with its direction as input
+  anchor_votes: 5     # prediction: the mean over the 5 most similar training frames as anchors
 optim:
   name: adamw
   lr_start: 1.0e-3

@@ -5,6 +5,8 @@ Pipeline (``variant="transcamp"``)::
     x_i = backbone(I_i)  or  batch["features"]                 image feature (the information part)
     p_i = (1,0,0,0, 0,0,0)                                       pose part (the learning part)
     z_i = W_in [x_i ⊕ p_i]                                       node embedding
+          (``anchor="retrieval"``: p_i = pose of the nearest training frame a_i, and
+           z_i = W_in [x_i ⊕ (x_i - x_a) ⊕ p_i]; see transcamp/anchors.py)
     e_ij = W_e [rel_init_ij ⊕ m_ij]                              edge embedding
     z   = MPNN^L(z, A)            (paper eq. 3)                  skipped by ``no-mpnn``
     z, e, att = GraphTransformer^L(z, e, A)   (eqs. 4-7)         skipped by ``temporal``
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Dict, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -60,6 +62,10 @@ class ModelConfig:
     dropout: float = 0.0                   # the paper trains without dropout
     edge_head: str = "edge"                # "edge" | "nodes" (forced "nodes" without graph layers)
     input_norm: str = "none"               # "none" | "l2": image features scaled to length sqrt(C) first
+    anchor: str = "none"                   # "none" | "retrieval": pose parts start at retrieved training poses
+    anchor_votes: int = 1                  # prediction: average over the anchors of the k nearest training frames
+    anchor_frame: str = "camera"           # "camera" | "world": the frame of the regressed correction
+    anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -75,6 +81,17 @@ class ModelConfig:
                                  f"choose one of {', '.join(VARIANTS)}")
         if self.input_norm not in ("none", "l2"):
             raise TransCampError(f"unknown input_norm {self.input_norm!r}: use none or l2")
+        if self.anchor not in ("none", "retrieval"):
+            raise TransCampError(f"unknown anchor {self.anchor!r}: use none or retrieval")
+        if self.anchor != "none" and self.variant != "posenet" and self.backbone != "none":
+            raise TransCampError("model.anchor needs cached features (backbone.freeze: all): the anchor bank "
+                                 "holds the training frames' cached descriptors; set model.anchor=none")
+        if self.anchor_frame not in ("world", "camera"):
+            raise TransCampError(f"unknown anchor_frame {self.anchor_frame!r}: use world or camera")
+        if self.anchor_geometry and self.anchor == "none":
+            raise TransCampError("model.anchor_geometry needs model.anchor: retrieval")
+        if self.anchor_votes < 1:
+            raise TransCampError(f"model.anchor_votes must be >= 1, got {self.anchor_votes}")
         if self.attention_scope not in ("edges", "global"):
             raise TransCampError(f"unknown attention scope {self.attention_scope!r}: use edges or global")
         if self.hidden_dim % self.heads or self.hidden_dim % 2:
@@ -127,6 +144,10 @@ class TransCamP(nn.Module):
     ``edge_q [B,N,N,4]``, ``edge_t [B,N,N,3]``, ``attention [B,N,N]``.
     Padded nodes never influence real ones; their outputs are identity poses.
 
+    ``cfg.anchor="retrieval"``: the model holds an anchor bank (:meth:`set_anchors`: training
+    features and poses, saved with the weights) and starts each node's pose part at the pose of
+    its anchor: ``batch["anchor_index"] [B,N]`` in training, else the nearest bank entry.
+
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
     """
@@ -154,7 +175,18 @@ class TransCamP(nn.Module):
         posenet = self.is_posenet
         self.encoder = (nn.Sequential(nn.Linear(cfg.input_dim, D), nn.ReLU(), nn.Linear(D, D), nn.ReLU())
                         if posenet else None)
-        self.node_in = None if posenet else nn.Linear(cfg.input_dim + 7, D)
+        self.anchored = cfg.anchor != "none" and cfg.variant != "posenet"  # PoseNet regresses each image alone
+        self.anchor_votes = int(cfg.anchor_votes)
+        self.camera_correction = self.anchored and cfg.anchor_frame == "camera"
+        self.anchor_geometry = self.anchored and cfg.anchor_geometry
+        anchor_in = (cfg.input_dim if self.anchored else 0) + (4 if self.anchor_geometry else 0)
+        self.node_in = None if posenet else nn.Linear(cfg.input_dim + anchor_in + 7, D)
+        if self.anchored:
+            self.register_buffer("anchor_feat", torch.zeros(0, cfg.input_dim))
+            self.register_buffer("anchor_pose", torch.zeros(0, 7))
+        else:  # plain attributes (not saved): TorchScript compiles the anchor code path either way
+            self.anchor_feat = torch.zeros(0, cfg.input_dim)
+            self.anchor_pose = torch.zeros(0, 7)
         self.edge_in = None if posenet else nn.Linear(8, D)
         self.corr_enc = CorrespondenceEncoder(self.corr_dim, fmap_dim) if self.use_corr else None
         self.mpnn = nn.ModuleList([MPNNLayer(D, self.corr_dim, cfg.dropout) for _ in range(layers["mpnn"])])
@@ -167,6 +199,76 @@ class TransCamP(nn.Module):
         self.abs_head = AbsolutePoseHead(D)
         edge_mode = cfg.edge_head if layers["graph"] > 0 else "nodes"
         self.rel_head = None if self.is_posenet else RelativePoseHead(D, edge_mode)
+
+    # ------------------------------------------------------------------ anchors
+    def set_anchors(self, features: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> None:
+        """The anchor bank: training ``features [M,C]``, quaternions ``q [M,4]`` and normalised ``t [M,3]``."""
+        features, q, t = (torch.as_tensor(a, dtype=torch.float32) for a in (features, q, t))
+        if not self.anchored:
+            raise TransCampError("set_anchors: this model was built without model.anchor")
+        if features.dim() != 2 or features.shape[1] != self.cfg.input_dim or q.shape != (features.shape[0], 4) \
+                or t.shape != (features.shape[0], 3) or features.shape[0] == 0:
+            raise TransCampError(f"set_anchors: expected features [M,{self.cfg.input_dim}], q [M,4], t [M,3] with "
+                                 f"M >= 1, got {tuple(features.shape)}, {tuple(q.shape)}, {tuple(t.shape)}")
+        if not (torch.isfinite(features).all() and torch.isfinite(q).all() and torch.isfinite(t).all()):
+            raise TransCampError("set_anchors: the anchor bank has NaN or infinite values")
+        device = self.anchor_feat.device
+        self.anchor_feat = features.to(device)
+        self.anchor_pose = torch.cat((unit_canonical(q), t), -1).to(device)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the bank's size is the run's number of training frames: take it from the weights
+        if self.anchored:
+            for name in ("anchor_feat", "anchor_pose"):
+                saved = state_dict.get(prefix + name)
+                if isinstance(saved, torch.Tensor):
+                    setattr(self, name, torch.zeros_like(saved, device=getattr(self, name).device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def nearest_anchors(self, x: torch.Tensor, k: int = 1) -> torch.Tensor:
+        """``features [...,C] -> [...,k]`` indices of the most similar bank entries, best first
+        (cosine, as the retrieval baseline; ``k`` is clipped to the bank's size)."""
+        bank = self.anchor_feat
+        if bank.shape[0] == 0:
+            raise TransCampError("this anchored model has an empty anchor bank: set_anchors() first")
+        sim = F.normalize(x, dim=-1) @ F.normalize(bank, dim=-1).T
+        return sim.topk(min(k, bank.shape[0]), dim=-1).indices
+
+    def _anchor_inputs(self, idx: torch.Tensor, geom: Optional[torch.Tensor], x: torch.Tensor, keep: torch.Tensor,
+                       node_mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(extra node inputs, pose parts) of anchors ``idx [B,N]`` (and their geometry ``[B,N,8]``).
+
+        The extra inputs are ``x - x_a`` and, with geometry, the unit direction from the anchor to
+        the node (in the frame the correction is regressed in) and the pair's score; the pose part
+        is the anchor's pose, its rotation turned by the two-view relative rotation when there is
+        one. Padded nodes get zeros and the identity.
+        """
+        xa = self.anchor_feat[idx]
+        if self.input_l2:
+            xa = F.normalize(xa, dim=-1) * math.sqrt(xa.shape[-1])
+        pose = self.anchor_pose[idx].to(x.dtype)
+        extra = [x - xa.to(x.dtype)]
+        if geom is not None:
+            qa, q_rel, direction = pose[..., :4], geom[..., :4].to(x.dtype), geom[..., 4:7].to(x.dtype)
+            if self.camera_correction:  # the direction in the frame of the turned rotation
+                direction = _quat_rotate(q_rel * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=x.dtype,
+                                                              device=x.device), direction)
+            else:
+                direction = _quat_rotate(qa, direction)
+            extra = extra + [direction, geom[..., 7:].to(x.dtype)]
+            pose = torch.cat((unit_canonical(quat_multiply_tensor(qa, q_rel)), pose[..., 4:]), -1)
+        identity = _identity_pose(idx.shape[0], idx.shape[1], x)
+        p = torch.where(node_mask.unsqueeze(-1), pose, identity)
+        return torch.cat(extra, -1) * keep, p
+
+    def _camera_correction(self, h: torch.Tensor, p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``anchor_frame="camera"``: the head's 7 outputs are a rotation and a shift in the anchor's
+        camera frame, ``R = R_a dR`` and ``t = t_a + R_a dt``: a step forward looks alike anywhere
+        in the scene, so the correction need not depend on where the anchor is."""
+        d = self.abs_head.mlp(h)
+        qa = p[..., :4]
+        dq = unit_canonical(d[..., :4] + _identity_pose(h.shape[0], h.shape[1], h)[..., :4])
+        return unit_canonical(quat_multiply_tensor(qa, dq)), p[..., 4:] + _quat_rotate(qa, d[..., 4:])
 
     # ------------------------------------------------------------------ inputs
     def image_features(self, images: torch.Tensor,
@@ -196,13 +298,43 @@ class TransCamP(nn.Module):
             x = batch["features"]
         else:
             x, fmap = self.image_features(batch["images"], batch["node_mask"])
-        node_mask = batch["node_mask"]
-        B, N = x.shape[0], x.shape[1]
         if self.input_l2:  # the descriptor's direction only, as retrieval compares them
             x = F.normalize(x, dim=-1) * math.sqrt(x.shape[-1])
+        if not self.anchored:
+            return self._forward_once(batch, x, fmap, None, None)
+        node_shape = batch["node_mask"].shape
+        ranked = batch.get("anchor_index")
+        geom = batch.get("anchor_geom")
+        if ranked is None:
+            if self.anchor_geometry:
+                raise TransCampError("this model reads the two-view geometry of its anchors: pass anchor_index "
+                                     "and anchor_geom (predict_frames(anchors=anchors.query_anchors(...)))")
+            ranked = self.nearest_anchors(x, self.anchor_votes)
+        elif ranked.dim() == 2:  # one anchor per node
+            ranked = ranked.unsqueeze(-1)
+            geom = geom.unsqueeze(-2) if geom is not None else None
+        if ranked.shape[:2] != node_shape or ranked.dim() != 3:
+            raise TransCampError(f"batch anchor_index has shape {ranked.shape}, expected {node_shape} or "
+                                 f"{node_shape} + (votes,)")
+        if self.anchor_geometry and (geom is None or geom.shape[:3] != ranked.shape or geom.shape[3] != 8):
+            raise TransCampError(f"batch anchor_geom must be anchor_index's shape {ranked.shape} + (8,)")
+        outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None)
+                for k in range(ranked.shape[-1])]
+        return outs[0] if len(outs) == 1 else _average_outputs(outs)
+
+    def _forward_once(self, batch: Dict[str, torch.Tensor], x: torch.Tensor, fmap: Optional[torch.Tensor],
+                      anchor_index: Optional[torch.Tensor], anchor_geom: Optional[torch.Tensor]
+                      ) -> Dict[str, torch.Tensor]:
+        node_mask = batch["node_mask"]
+        B, N = x.shape[0], x.shape[1]
         keep = node_mask.unsqueeze(-1).to(x.dtype)
+        extra: Optional[torch.Tensor] = None
+        if anchor_index is not None:
+            extra, p = self._anchor_inputs(anchor_index, anchor_geom if self.anchor_geometry else None, x, keep,
+                                           node_mask)
+        else:
+            p = _identity_pose(B, N, x)
         x = x * keep
-        p = _identity_pose(B, N, x)
 
         encoder = self.encoder
         if encoder is not None:
@@ -229,7 +361,7 @@ class TransCamP(nn.Module):
         assert node_in is not None
         assert edge_in is not None
         assert rel_head is not None
-        h = node_in(torch.cat((x, p), -1)) * keep
+        h = node_in(torch.cat([x, p] if extra is None else [x, extra, p], -1)) * keep
         e = edge_in(torch.cat((rel_init, adj.unsqueeze(-1)), -1)) * pair_mask.unsqueeze(-1).to(x.dtype)
 
         corr_feat: Optional[torch.Tensor] = None
@@ -248,11 +380,31 @@ class TransCamP(nn.Module):
         if temporal is not None:
             h = temporal(h, batch["order"], node_mask)
 
-        q, t = self.abs_head(h, p)
+        if self.camera_correction:
+            q, t = self._camera_correction(h, p)
+        else:
+            q, t = self.abs_head(h, p)
         q = torch.where(node_mask.unsqueeze(-1), q, p[..., :4])
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)
         return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
+
+
+def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:
+    """Mean of several forward passes: translations and attention averaged, quaternions averaged on
+    the first pass's hemisphere and normalised (close rotations: the chordal mean)."""
+    first = outs[0]
+    avg: Dict[str, torch.Tensor] = {}
+    for key in first.keys():
+        ref = first[key]
+        total = torch.zeros_like(ref)
+        for out in outs:
+            v = out[key]
+            if key in ("q", "edge_q"):
+                v = torch.where((v * ref).sum(-1, keepdim=True) < 0, -v, v)
+            total = total + v
+        avg[key] = unit_canonical(total) if key in ("q", "edge_q") else total / len(outs)
+    return avg
 
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

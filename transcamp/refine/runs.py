@@ -15,9 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from transcamp.config import data_sections
-from transcamp.datasets import load_section
-from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.refine.cameras import require_intrinsics
 from transcamp.refine.map import SceneMap, build_map
@@ -43,10 +40,7 @@ def run_settings(run, overrides: dict | None = None) -> RefineSettings:
 
 def training_frames(run, data_index: int = 0) -> list:
     """The training split of the run's dataset ``data[data_index]``."""
-    sections = data_sections(run.config)
-    if not 0 <= data_index < len(sections):
-        raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s)")
-    return load_section(sections[data_index]).split("train")
+    return run.training_frames(data_index)
 
 
 def config_map(graph_cfg: dict, train_frames: Sequence, settings: RefineSettings, cache_dir: str | Path,

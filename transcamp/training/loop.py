@@ -32,6 +32,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from transcamp.anchors import attach_anchors, query_anchors
 from transcamp.config import CONFIG_DIR, VARIANTS, cache_root, load_config, needs_graph
 from transcamp.data import Part, load_parts
 from transcamp.errors import TransCampError
@@ -64,10 +65,11 @@ def evaluate_parts(model, parts: list[Part], cfg: dict, device) -> dict:
     for part in parts:
         if not part.test:
             continue
+        anchors = query_anchors(model, part.test, part.test_feats, part.train, cache_root(cfg), cfg["graph"])
         q, t, _ = predict_frames(model, part.test, part.graph, part.test_feats, part.normalizer,
                                  window_size=int(cfg["graph"]["window"]), skip=int(cfg["graph"]["skip"]),
                                  device=device, batch_windows=int(cfg["train"]["batch"]),
-                                 unordered=bool(cfg["graph"]["unordered"]), images=part.images)
+                                 unordered=bool(cfg["graph"]["unordered"]), images=part.images, anchors=anchors)
         te, re = pose_errors(q, t, np.stack([f.q for f in part.test]), np.stack([f.t for f in part.test]))
         te_all.append(te)
         re_all.append(re)
@@ -173,6 +175,7 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     model = build_network(variant, mc, feature_dim, cfg["backbone"]).to(device)
     if init_from is not None and ckpt is None:
         _init_weights(model, Path(init_from), variant)
+    attach_anchors(model, parts, cfg["train"], caches, cfg["graph"], show)
     loss_fn = build_loss(cfg["loss"])
     optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
     scheduler = build_scheduler(optimizer, cfg)
@@ -307,6 +310,7 @@ def _init_weights(model, path: Path, variant: str) -> None:
     state = ckpt.get("model") if "model" in ckpt else ckpt
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise TransCampError(f"--init-from {path}: no model weights in this file")
+    state = {k: v for k, v in state.items() if not k.startswith("anchor_")}  # the bank is this run's own
     own = model.state_dict()
     mismatched = [k for k, v in state.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
     if mismatched:

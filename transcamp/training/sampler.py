@@ -17,8 +17,9 @@ class WindowSampler:
     every ``world``-th. With augmented features each node also draws which copy it uses.
     ``reverse`` is the probability that a window is given in reverse capture order: test walks
     may go either way through a scene, and the temporal layers should not learn the training
-    walks' direction. The state is just ``(epoch, position)``, so a resumed run sees exactly the
-    same windows.
+    walks' direction. With anchor candidates (``part.anchors [M,K]``, ``model.anchor``) each node
+    also draws which of its K candidates is its anchor. The state is just ``(epoch, position)``,
+    so a resumed run sees exactly the same windows.
     """
 
     def __init__(self, parts: list, size: int, skip: int, batch: int, seed: int,
@@ -55,11 +56,13 @@ class WindowSampler:
             # no draw when off (such runs stay as they were) or for a one-frame window (nothing to turn)
             if self.reverse > 0 and len(w) > 1 and rng.random() < self.reverse:
                 w, sel = w[::-1], sel[::-1]
-            out.append((p, w, sel))
+            anchors = getattr(self.parts[p], "anchors", None)
+            pick = None if anchors is None else rng.integers(0, anchors.shape[1], size=len(w)).tolist()
+            out.append((p, w, sel, pick))
         return out
 
-    def next_batch(self) -> list[tuple[int, list[int], list[int]]]:
-        """``batch`` items ``(part, window frame indices, feature copy per node)``."""
+    def next_batch(self) -> list[tuple[int, list[int], list[int], list[int] | None]]:
+        """``batch`` items ``(part, window frame indices, feature copy per node, anchor pick per node or None)``."""
         if self._items is None:
             self._items = self._build(self.epoch)
         if self.pos + self.batch > len(self._items):

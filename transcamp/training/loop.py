@@ -175,7 +175,11 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     model = build_network(variant, mc, feature_dim, cfg["backbone"]).to(device)
     if init_from is not None and ckpt is None:
         _init_weights(model, Path(init_from), variant)
-    attach_anchors(model, parts, cfg["train"], caches, cfg["graph"], show)
+    if dist_info.main:  # anchors' pairs: rank 0 matches them first, as it prepares the caches
+        attach_anchors(model, parts, cfg["train"], caches, cfg["graph"], show)
+    dist_info.barrier()
+    if not dist_info.main:
+        attach_anchors(model, parts, cfg["train"], caches, cfg["graph"], False)
     loss_fn = build_loss(cfg["loss"])
     optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
     scheduler = build_scheduler(optimizer, cfg)

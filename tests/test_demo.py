@@ -33,16 +33,19 @@ def test_fast_demo_outputs_and_resume(tmp_path, capsys):
             assert (out / "eval" / variant / name).is_file(), (variant, name)
     assert (out / "eval" / "transcamp" / "graph.png").is_file()
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["mode"] == "fast" and set(summary["metrics"]) == {"transcamp", "posenet", "transcamp+refine"}
+    assert summary["mode"] == "fast"
+    assert set(summary["metrics"]) == {"transcamp", "posenet", "retrieval", "transcamp+refine"}
     assert 0 <= summary["refine"]["refined_share"] <= 1 and "transcamp+refine" in printed
     assert (out / "eval" / "transcamp-refine" / "predictions_raw.txt").is_file()
     assert set(summary["transcamp_beats_posenet"]) == {"median_translation", "median_rotation"}
+    assert set(summary["transcamp_beats_retrieval"]) == {"median_translation", "median_rotation"}
+    assert (out / "eval" / "retrieval" / "predictions.txt").is_file() and "retrieval" in printed
     if usable_cores() >= 2:  # posenet and the map came from the second process
         assert {"map", "wait_second_process", "train_posenet"} <= set(summary["seconds"])
 
     again = run_demo(out, fast=True, device="cpu", progress=False)
     assert again["actions"] == {"synth": "reused", "train_transcamp": "reused (step 12)",
-                                "train_posenet": "reused (step 12)"}
+                                "train_posenet": "reused (step 12)", "train_retrieval": "reused (step 0)"}
     assert again["metrics"] == summary["metrics"]
     with pytest.raises(TransCampError, match="another scene"):
         run_demo(out, fast=False, device="cpu", progress=False)

@@ -1,4 +1,5 @@
-"""`transcamp demo`: the whole pipeline on the built-in synthetic scene, TransCamP against PoseNet.
+"""`transcamp demo`: the whole pipeline on the built-in synthetic scene, TransCamP against PoseNet
+and nearest-image retrieval.
 
 Stages, each skipped when its result is already in ``--out`` (so an interrupted demo resumes):
 
@@ -11,7 +12,8 @@ Stages, each skipped when its result is already in ``--out`` (so an interrupted 
    builds the map of the training views that ``--refine`` needs (each single-threaded);
 4. ``eval`` – ``transcamp eval`` of both runs into ``OUT/eval/VARIANT``, and of the transcamp
    run with ``--refine`` (geometric refinement against the training views) into
-   ``OUT/eval/transcamp-refine``;
+   ``OUT/eval/transcamp-refine``, and of the ``retrieval`` baseline (the pose of the most
+   similar training image: no training) into ``OUT/eval/retrieval``;
 5. the side-by-side table (printed, ``OUT/table.txt``), ``OUT/summary.json`` (metrics, stage
    times), ``OUT/cdf.png`` (both methods, paper Fig. 4) and ``OUT/trajectory.png``.
 
@@ -48,6 +50,7 @@ from transcamp.training.loop import train
 
 VARIANTS = ("transcamp", "posenet")
 REFINED = "transcamp+refine"  # the transcamp run, evaluated with --refine (shown beside the raw poses)
+BASELINE = "retrieval"        # nearest training image: no training, shown beside the networks
 
 SETTINGS = {
     "full": {"scene": {"num_sequences": 4, "frames_per_sequence": 100, "test_sequences": 1},
@@ -103,7 +106,7 @@ def _train(cfg: dict, run_dir: Path, progress: bool) -> str:
     steps = int(cfg["train"]["steps"])
     if (run_dir / "checkpoint.pt").is_file():
         done = checkpoint_step(run_dir)
-        if done >= steps:
+        if done >= steps or cfg["model"]["variant"] == BASELINE:  # retrieval: stored at step 0, nothing to train
             return f"reused (step {done})"
         train(cfg, run_dir, resume=True, progress=progress)
         return f"resumed from step {done}"
@@ -224,6 +227,15 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
             pool.join()
 
 
+    t0 = time.perf_counter()  # the bar a pose regressor must clear (Sattler et al. 2019): the nearest training image
+    actions["train_retrieval"] = _train(demo_config(scene, out / "cache", BASELINE, mode, device),
+                                        out / "runs" / BASELINE, False)
+    results[BASELINE] = evaluate_run(out / "runs" / BASELINE, "test", out / "eval" / BASELINE, device, progress=False)
+    times["retrieval"] = time.perf_counter() - t0
+    print(f"[demo] retrieval (nearest training image by descriptor): median "
+          f"{results[BASELINE].summary['median_translation_error']:.3f} {results[BASELINE].units}, "
+          f"{results[BASELINE].summary['median_rotation_error_deg']:.2f} deg ({times['retrieval']:.1f} s)", flush=True)
+
     t0 = time.perf_counter()
     refined = REFINED.removesuffix("+refine")
     results[REFINED] = evaluate_run(out / "runs" / refined, "test", out / "eval" / f"{refined}-refine", device,
@@ -239,16 +251,18 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     table = side_by_side(summaries)
     units = results[VARIANTS[0]].units
     plot_cdf(out / "cdf.png", {v: (r.translation_errors, r.rotation_errors_deg) for v, r in results.items()},
-             units=units, title="synthetic scene, test split: TransCamP (raw and refined) vs PoseNet")
+             units=units, title="synthetic scene, test split: TransCamP (raw and refined) vs PoseNet and retrieval")
     plot_trajectory(out / "trajectory.png", results[VARIANTS[0]].t_gt, {v: r.t for v, r in results.items()},
                     units=units, title="synthetic scene, test trajectory (top-down)")
     times["total"] = time.perf_counter() - start
-    a, b = (summaries[v] for v in VARIANTS)
+    a, b, r = (summaries[v] for v in (*VARIANTS, BASELINE))
     beats = {"median_translation": a["median_translation_error"] < b["median_translation_error"],
              "median_rotation": a["median_rotation_error_deg"] < b["median_rotation_error_deg"]}
+    beats_retrieval = {"median_translation": a["median_translation_error"] < r["median_translation_error"],
+                       "median_rotation": a["median_rotation_error_deg"] < r["median_rotation_error_deg"]}
     summary = {"mode": mode, "device": device, "threads": torch.get_num_threads(), "seed": seed,
                "scene": str(scene), "seconds": {k: round(v, 2) for k, v in times.items()}, "actions": actions,
-               "transcamp_beats_posenet": beats,
+               "transcamp_beats_posenet": beats, "transcamp_beats_retrieval": beats_retrieval,
                "metrics": {v: {k: s[k] for k in ("median_translation_error", "mean_translation_error",
                                                   "median_rotation_error_deg", "mean_rotation_error_deg",
                                                   "recall", "num_frames")} for v, s in summaries.items()},
@@ -260,7 +274,9 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     print(table)
     print()
     verdict = "beats" if all(beats.values()) else "does not beat"
-    print(f"[demo] transcamp {verdict} posenet on median errors ({beats}); total {times['total']:.1f} s; "
+    verdict_r = "beats" if all(beats_retrieval.values()) else "does not beat"
+    print(f"[demo] transcamp {verdict} posenet ({beats}) and {verdict_r} retrieval ({beats_retrieval}) on median "
+          f"errors; total {times['total']:.1f} s; "
           f"wrote {out / 'table.txt'}, summary.json, cdf.png, trajectory.png")
     return summary
 

@@ -160,8 +160,9 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
     desc = descriptors if descriptors.dim() == 2 else descriptors[0]
     index = model.nearest_anchors(desc.to(model.anchor_feat.device), model.anchor_votes).cpu()
     nodes = list(frames)
-    if dataset_cache_dir(Path("."), nodes) != dataset_cache_dir(Path("."), anchor_frames):
-        digest = hashlib.sha1(str(dataset_cache_dir(Path("."), nodes)).encode()).hexdigest()[:10]
+    folder = dataset_cache_dir(Path("."), nodes)  # (only compared: which dataset the frames come from)
+    if folder != dataset_cache_dir(Path("."), anchor_frames):
+        digest = hashlib.sha1(str(folder).encode()).hexdigest()[:10]
         nodes = [dataclasses.replace(f, name=f"@{digest}/{f.name}") for f in nodes]
     geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress)
     return index, torch.as_tensor(geometry)

@@ -156,9 +156,10 @@ def side_by_side(summaries: dict[str, dict]) -> str:
 
 def _train_and_eval(configs: dict, out: Path, device: str, progress: bool, side, times: dict,
                     actions: dict) -> dict:
-    """Train (or take from the second process, ``side``) and evaluate each variant."""
+    """Train (or take from the second process, ``side``) and evaluate each variant and the retrieval
+    baseline (the bar a pose regressor must clear, Sattler et al. 2019; nothing to train)."""
     results = {}
-    for variant in VARIANTS:
+    for variant in (*VARIANTS, BASELINE):
         t0 = time.perf_counter()
         if variant == "posenet" and side is not None:
             done = side.get()
@@ -210,7 +211,7 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     times["prepare"] = time.perf_counter() - t0
     print(f"[demo] prepare (embeddings, features, matches): {graph_stats} ({times['prepare']:.1f} s)", flush=True)
 
-    configs = {v: demo_config(scene, out / "cache", v, mode, device) for v in VARIANTS}
+    configs = {v: demo_config(scene, out / "cache", v, mode, device) for v in (*VARIANTS, BASELINE)}
     pool = side = None
     if device == "cpu" and usable_cores() >= 2:
         with single_threaded_children():
@@ -226,15 +227,6 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
             pool.terminate()  # no-op once the second process is done; stops it when the first failed
             pool.join()
 
-
-    t0 = time.perf_counter()  # the bar a pose regressor must clear (Sattler et al. 2019): the nearest training image
-    actions["train_retrieval"] = _train(demo_config(scene, out / "cache", BASELINE, mode, device),
-                                        out / "runs" / BASELINE, False)
-    results[BASELINE] = evaluate_run(out / "runs" / BASELINE, "test", out / "eval" / BASELINE, device, progress=False)
-    times["retrieval"] = time.perf_counter() - t0
-    print(f"[demo] retrieval (nearest training image by descriptor): median "
-          f"{results[BASELINE].summary['median_translation_error']:.3f} {results[BASELINE].units}, "
-          f"{results[BASELINE].summary['median_rotation_error_deg']:.2f} deg ({times['retrieval']:.1f} s)", flush=True)
 
     t0 = time.perf_counter()
     refined = REFINED.removesuffix("+refine")

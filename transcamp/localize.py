@@ -46,7 +46,7 @@ from transcamp.io import check_output_file
 from transcamp.posefile import write_poses
 from transcamp.predict import inference_windows, predict_frames, window_pairs
 from transcamp.refine import format_report
-from transcamp.refine.runs import check_refine, refine_run_predictions, training_frames
+from transcamp.refine.runs import check_refine, refine_run_predictions
 from transcamp.runs import load_run
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
@@ -228,7 +228,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     if refine:
         if K is None:
             raise TransCampError("--refine needs --intrinsics (the 3x3 camera matrix of the images as stored)")
-        train = training_frames(run)
+        train = run.training_frames()
         check_refine([], train, overrides, run)
     report = None
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-") as tmp:
@@ -252,7 +252,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
                                         pairs=window_pairs(frames, windows), summary=False)
         q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
                                       progress=progress, unordered=not sequential, images=run.image_source(),
-                                      anchors=run.anchors(frames, emb, cache_root, progress))
+                                      anchors=run.anchors(frames, emb, cache_root, progress, train))
         q_raw, t_raw = q, t
         if refine:
             queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],

@@ -172,13 +172,15 @@ class Run:
             raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s)")
         return load_section(sections[data_index]).split("train")
 
-    def anchors(self, frames: Sequence, embeddings: torch.Tensor, cache_dir=None, progress: bool = True):
+    def anchors(self, frames: Sequence, embeddings: torch.Tensor, cache_dir=None, progress: bool = True,
+                train_frames: Sequence | None = None):
         """``predict_frames(anchors=)`` for a model that matches its anchors (``model.anchor_geometry``;
-        the run's training images are read from its dataset), else None."""
+        ``train_frames``: the run's training split when the caller has read it already), else None."""
         if not getattr(self.model, "anchor_geometry", False):
             return None
-        return query_anchors(self.model, frames, embeddings, self.training_frames(), self.cache_dir(cache_dir),
-                             self.config["graph"], progress)
+        train = self.training_frames() if train_frames is None else list(train_frames)
+        return query_anchors(self.model, frames, embeddings, train, self.cache_dir(cache_dir), self.config["graph"],
+                             progress)
 
     def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
                 progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -11,7 +11,7 @@ from transcamp.training.sampler import WindowSampler
 def _part(n=40):
     frames = [Frame(f"s/{i}", f"s/{i}.png", np.array([1.0, 0, 0, 0]), np.zeros(3), "s", i, "train")
               for i in range(n)]
-    return SimpleNamespace(train=frames, copies=1, neighbours=None)
+    return SimpleNamespace(train=frames, copies=1, neighbours=None, anchors=None)
 
 
 def _windows(reverse, steps=30, state=None, size=5):

@@ -251,8 +251,7 @@ class TransCamP(nn.Module):
         if geom is not None:
             qa, q_rel, direction = pose[..., :4], geom[..., :4].to(x.dtype), geom[..., 4:7].to(x.dtype)
             if self.camera_correction:  # the direction in the frame of the turned rotation
-                direction = _quat_rotate(q_rel * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=x.dtype,
-                                                              device=x.device), direction)
+                direction = _quat_rotate(_quat_conj(q_rel), direction)
             else:
                 direction = _quat_rotate(qa, direction)
             extra = extra + [direction, geom[..., 7:].to(x.dtype)]
@@ -343,7 +342,7 @@ class TransCamP(nn.Module):
             t = t * keep
             qi, qj = q.unsqueeze(2).expand(-1, -1, N, -1), q.unsqueeze(1).expand(-1, N, -1, -1)
             ti, tj = t.unsqueeze(2).expand(-1, -1, N, -1), t.unsqueeze(1).expand(-1, N, -1, -1)
-            qi_inv = qi * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+            qi_inv = _quat_conj(qi)
             edge_q = unit_canonical(quat_multiply_tensor(qi_inv, qj))
             edge_t = _quat_rotate(qi_inv, tj - ti)
             eye = torch.eye(N, dtype=x.dtype, device=x.device).unsqueeze(0)
@@ -405,6 +404,11 @@ def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Ten
             total = total + v
         avg[key] = unit_canonical(total) if key in ("q", "edge_q") else total / len(outs)
     return avg
+
+
+def _quat_conj(q: torch.Tensor) -> torch.Tensor:
+    """Conjugate (the inverse of a unit quaternion), scriptable (``poses.quat_inverse`` takes numpy too)."""
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
 
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -38,11 +38,6 @@ def run_settings(run, overrides: dict | None = None) -> RefineSettings:
     return RefineSettings.from_config({**stored, **(overrides or {})})
 
 
-def training_frames(run, data_index: int = 0) -> list:
-    """The training split of the run's dataset ``data[data_index]``."""
-    return run.training_frames(data_index)
-
-
 def config_map(graph_cfg: dict, train_frames: Sequence, settings: RefineSettings, cache_dir: str | Path,
                progress: bool = True) -> SceneMap:
     """The map of ``train_frames`` with the features of ``graph_cfg`` (a config's ``graph``
@@ -68,7 +63,7 @@ def refine_run_predictions(run, frames: Sequence, q: np.ndarray, t: np.ndarray,
     ``query_embeddings [M,C]`` their backbone embeddings (default: from the run's cache)."""
     require_intrinsics(frames, "query")
     settings = run_settings(run, overrides)
-    train_frames = training_frames(run, data_index) if train_frames is None else list(train_frames)
+    train_frames = run.training_frames(data_index) if train_frames is None else list(train_frames)
     smap = run_map(run, train_frames, settings, cache_dir, progress)
     if query_cache is None:
         query_cache = prepare_graph_cache(frames, run.cache_dir(cache_dir), run.config["graph"], progress)

@@ -56,7 +56,7 @@ class WindowSampler:
             # no draw when off (such runs stay as they were) or for a one-frame window (nothing to turn)
             if self.reverse > 0 and len(w) > 1 and rng.random() < self.reverse:
                 w, sel = w[::-1], sel[::-1]
-            anchors = getattr(self.parts[p], "anchors", None)
+            anchors = self.parts[p].anchors
             pick = None if anchors is None else rng.integers(0, anchors.shape[1], size=len(w)).tolist()
             out.append((p, w, sel, pick))
         return out

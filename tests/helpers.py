@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from transcamp.config import load_config
+from transcamp.config import ANCHORS_OFF, load_config
 from transcamp.evaluate import evaluate_run
 from transcamp.localize import localize
 from transcamp.posefile import read_poses
@@ -23,8 +23,7 @@ def tiny_overrides(root: Path, cache: Path, *extra: str, steps: int = 6) -> list
             "backbone.short_side=128", "graph.long_side=200", "model.hidden_dim=16", "model.heads=2",
             "model.mpnn_layers=1", "model.graph_layers=1", "model.temporal_layers=1", "train.batch=2",
             f"train.steps={steps}", "train.eval_every=1000", "train.checkpoint_every=1000", "train.log_every=1",
-            "train.device=cpu", "backbone.augment_copies=0", "model.anchor=none", "model.anchor_geometry=false",
-            *extra]
+            "train.device=cpu", "backbone.augment_copies=0", *ANCHORS_OFF, *extra]
 
 
 def assert_localize_matches_eval(run_dir: Path, scene: Path, tmp_path: Path) -> None:

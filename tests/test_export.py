@@ -75,18 +75,20 @@ def test_export_matches_pytorch(run_dir, tmp_path, fmt, capsys):
 @pytest.mark.parametrize("geometry", [False, True])
 def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, capsys, geometry):
     """Anchors without geometry: the bank is inside and the exported network retrieves them itself.
-    With geometry (synth.yaml's default) the anchors and their geometry are two more inputs,
-    and the file names the training frames the indices point to."""
+    With geometry and triangulation (synth.yaml's default) the anchors and their geometry are two
+    more inputs, and the file names the training frames the indices point to."""
+    per_node = 3 if geometry else 2
     run = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval", "train.anchor_exclude=1",
                    "model.anchor_votes=2", f"model.anchor_geometry={str(geometry).lower()}",
-                   label=f"anchored-{geometry}")
+                   f"model.anchor_triangulate={3 if geometry else 0}", label=f"anchored-{geometry}")
     out = tmp_path / "anchored.onnx"
     assert cli.main(["export", "--run", str(run), "--format", "onnx", "--out", str(out)]) == 0
     capsys.readouterr()
     fn = load_exported(out)
     loaded = load_run(run)
     net = build_exportable(loaded)
-    other = example_inputs(2, 5, loaded.feature_dim, 32, seed=3, bank=int(loaded.model.anchor_feat.shape[0]), votes=2)
+    other = example_inputs(2, 5, loaded.feature_dim, 32, seed=3, bank=int(loaded.model.anchor_feat.shape[0]),
+                           per_node=per_node)
     names = input_names(net.uses_corr, False, net.uses_anchors)
     assert ("anchor_index" in names) == geometry and len(feed(other, net)) == len(names)
     ref = reference_outputs(net, other)
@@ -99,7 +101,8 @@ def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, caps
         import onnx
 
         meta = json.loads({p.key: p.value for p in onnx.load(str(out)).metadata_props}["transcamp"])
-        assert meta["anchors"]["votes"] == 2 and len(meta["anchors"]["training_frames"]) == meta["anchors"]["bank"]
+        anchors = meta["anchors"]
+        assert anchors["per_node"] == per_node and len(anchors["training_frames"]) == anchors["bank"]
 
 
 def test_export_metadata_and_posenet(tmp_path_factory, synth_scene, tmp_path):

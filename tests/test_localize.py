@@ -66,13 +66,14 @@ def test_sequential_with_intrinsics_matches_eval(run_dir, synth_scene, tmp_path)
 
 
 def test_anchor_geometry_run_localizes_as_it_evaluates(tmp_path_factory, synth_scene, tmp_path):
-    """A run that matches each image with its anchors (model.anchor_geometry): localize, whose
-    images come from another folder and cache, gives eval's poses."""
+    """A run that matches each image with its anchors and triangulates from them
+    (model.anchor_geometry, anchor_triangulate): localize, whose images come from another folder
+    and cache, gives eval's poses."""
     run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
-                       "model.anchor_geometry=true", "model.anchor_frame=camera", "train.anchor_exclude=1",
-                       label="anchor-geometry")
+                       "model.anchor_geometry=true", "model.anchor_triangulate=3", "model.anchor_frame=camera",
+                       "train.anchor_exclude=1", label="anchor-geometry")
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert ckpt["model_config"]["anchor_geometry"] is True
+    assert ckpt["model_config"]["anchor_geometry"] is True and ckpt["model_config"]["anchor_triangulate"] == 3
     assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
 
 

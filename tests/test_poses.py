@@ -212,3 +212,33 @@ def test_orthonormalize_and_is_rotation():
     assert P.is_rotation(fixed, tol=1e-12).all()
     assert (P.rotation_angle(fixed, R) < 1e-3).all()
     assert not P.is_rotation(-R).any()
+
+
+def test_intersect_rays_is_the_least_squares_point_and_flags_ill_posed_rays():
+    """Against the stacked linear system ``(I - u u^T) c = (I - u u^T) o`` solved by lstsq, and the
+    spread against the normal matrix's smallest eigenvalue."""
+    rng = np.random.default_rng(3)
+    centre = rng.normal(size=3)
+    origins = centre + rng.normal(size=(6, 3)) * 2.0
+    u = centre - origins + 0.05 * rng.normal(size=(6, 3))   # noisy rays towards the centre
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.array([1.0, 1, 1, 1, 0.5, 0])                       # the last ray does not count
+    proj = [np.sqrt(wi) * (np.eye(3) - np.outer(ui, ui)) for ui, wi in zip(u, w)]
+    want = np.linalg.lstsq(np.vstack(proj), np.concatenate([p @ o for p, o in zip(proj, origins)]), rcond=None)[0]
+    point, spread, ok = P.intersect_rays(origins, u, w)
+    assert ok and np.allclose(point, want, atol=1e-9)
+    A = sum(wi * (np.eye(3) - np.outer(ui, ui)) for ui, wi in zip(u, w))
+    lam = np.linalg.eigvalsh(A)
+    assert lam[0] / w.sum() / 3 <= spread <= lam[0] / w.sum()   # det/e2 = l1 l2 l3 / (l1 l2 + l1 l3 + l2 l3)
+    # two nearly parallel rays: spread about the squared sine / 2 between them
+    v = np.array([[0.0, 0, 1], [np.sin(0.1), 0, np.cos(0.1)]])
+    _, s2, _ = P.intersect_rays(np.array([[0.0, 0, 0], [-1.0, 0, 0]]), v, np.ones(2))
+    assert s2 == pytest.approx((1 - np.cos(0.1)) / 2, rel=0.1)
+    # parallel rays, one ray, and a point behind a ray are not ok: the weighted mean of the origins
+    for dirs, weights in ((np.tile(u[:1], (6, 1)), np.ones(6)), (u, np.eye(6)[0]), (-u, np.ones(6))):
+        point, spread, ok = P.intersect_rays(origins, dirs, weights)
+        assert not ok and spread == 0
+        assert np.allclose(point, (weights[:, None] * origins).sum(0) / weights.sum())
+    batched = P.intersect_rays(torch.as_tensor(np.stack([origins, origins]), dtype=torch.float32),
+                             torch.as_tensor(np.stack([u, u]), dtype=torch.float32), torch.ones(2, 6))
+    assert batched[0].shape == (2, 3) and batched[1].shape == (2,) and batched[2].tolist() == [True, True]

@@ -15,7 +15,9 @@ With ``model.anchor_geometry`` each (anchor, node) pair is also matched like a v
 rotation into the node's starting rotation, and the unit direction from the anchor to the node
 and the matching score are node inputs (:func:`pair_geometry`). Then the anchors are chosen
 outside the model (:func:`query_anchors`), since the pairs must be matched before the forward
-pass.
+pass. With ``model.anchor_triangulate: k`` a node ranks k anchors (k distinct draws among its
+candidates in training, its k most similar training frames in prediction) and the model starts
+its centre where their rays meet (docs/model.md, "Anchors").
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ import torch
 
 from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
-from transcamp.graph.prepare import prepare_graph_cache
+from transcamp.graph.cache import GraphCache
+from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.io import dataset_cache_dir
 from transcamp.windows import sequence_groups
 
@@ -100,8 +103,14 @@ def attach_anchors(model, parts: Sequence, train_cfg: dict, cache_root=None, gra
     t = np.asarray(part.normalizer.normalize(np.stack([f.t for f in part.train])))
     model.set_anchors(feats, q, t)
     defaults = DEFAULTS["train"]  # (a run's config.yaml is read as written: keys may be missing)
-    part.anchors = anchor_candidates(part.train, feats, int(train_cfg.get("anchor_topk", defaults["anchor_topk"])),
+    topk = int(train_cfg.get("anchor_topk", defaults["anchor_topk"]))
+    draws = max(1, int(getattr(model, "anchor_triangulate", 0)))
+    if draws > topk:
+        raise TransCampError(f"model.anchor_triangulate {draws} needs train.anchor_topk >= {draws} (each training "
+                             f"node triangulates from that many of its {topk} candidates)")
+    part.anchors = anchor_candidates(part.train, feats, topk,
                                      int(train_cfg.get("anchor_exclude", defaults["anchor_exclude"])))
+    part.anchor_draws = draws
     if getattr(model, "anchor_geometry", False):
         part.anchor_geometry = training_geometry(part, cache_root, graph_cfg, progress)
 
@@ -124,12 +133,19 @@ def _candidate_pairs(anchor_frames: Sequence, nodes: Sequence, index: np.ndarray
 
 
 def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, cache_root, graph_cfg: dict,
-                 progress: bool) -> np.ndarray:
-    """Match every node with its anchors ``index [M,k]`` and read back their geometry ``[M,k,8]``."""
+                 progress: bool, sources: Sequence[tuple[Path, list[tuple[str, str]]]] = ()) -> np.ndarray:
+    """Match every node with its anchors ``index [M,k]`` and read back their geometry ``[M,k,8]``.
+
+    ``sources``: graph cache folders that may hold some of the frames' features already, each with
+    its ``(name there, name here)`` pairs (:meth:`GraphCache.adopt_features`)."""
     used = sorted({int(j) for j in index.flatten()})
     frames = {f.name: f for f in [anchor_frames[j] for j in used] + list(nodes)}
     pairs = _candidate_pairs(anchor_frames, nodes, index)
     wanted = sorted({(a, b) if a <= b else (b, a) for a, b in pairs if a != b})
+    if sources:
+        target = GraphCache(graph_cache_dir(list(frames.values()), cache_root), graph_settings(graph_cfg))
+        for folder, names in sources:
+            target.adopt_features(folder, [(there, here) for there, here in names if here in frames])
     cache = prepare_graph_cache(list(frames.values()), cache_root, graph_cfg, progress=progress, pairs=wanted,
                                 summary=False)
     return pair_geometry(cache, pairs).reshape(index.shape[0], index.shape[1], GEOMETRY_DIM)
@@ -141,15 +157,18 @@ def training_geometry(part, cache_root, graph_cfg: dict, progress: bool = True) 
 
 
 def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_frames: Sequence | None,
-                  cache_root, graph_cfg: dict, progress: bool = False) -> tuple[torch.Tensor, torch.Tensor] | None:
+                  cache_root, graph_cfg: dict, progress: bool = False,
+                  anchor_cache_root=None) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Anchors of ``frames`` for :func:`transcamp.predict.predict_frames` (``anchors=``), or None when
     the model retrieves its own (no ``model.anchor_geometry``).
 
-    ``(index [M,k], geometry [M,k,8])``: each frame's ``model.anchor_votes`` most similar training
+    ``(index [M,k], geometry [M,k,8])``: each frame's ``model.anchors_per_node()`` most similar training
     frames and the two-view geometry of each pair, matched in the training dataset's graph cache.
     ``anchor_frames`` is the run's training split, in the bank's order. Frames from another folder
     (``localize``) are matched under names prefixed with a digest of their folder, so that they
-    never collide with a training frame of the same relative name.
+    never collide with a training frame of the same relative name. Their features, and the
+    training frames' when ``anchor_cache_root`` (the run's own cache) holds them, are taken from
+    those caches instead of being extracted again.
     """
     if not getattr(model, "anchor_geometry", False):
         return None
@@ -158,11 +177,16 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
         raise TransCampError(f"this run's anchors are matched with its training images: expected its "
                              f"{model.anchor_feat.shape[0]} training frames, got {got}")
     desc = descriptors if descriptors.dim() == 2 else descriptors[0]
-    index = model.nearest_anchors(desc.to(model.anchor_feat.device), model.anchor_votes).cpu()
+    index = model.nearest_anchors(desc.to(model.anchor_feat.device), model.anchors_per_node()).cpu()
     nodes = list(frames)
     folder = dataset_cache_dir(Path("."), nodes)  # (only compared: which dataset the frames come from)
+    sources = []
     if folder != dataset_cache_dir(Path("."), anchor_frames):
         digest = hashlib.sha1(str(folder).encode()).hexdigest()[:10]
         nodes = [dataclasses.replace(f, name=f"@{digest}/{f.name}") for f in nodes]
-    geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress)
+        sources.append((graph_cache_dir(frames, cache_root), [(f.name, n.name) for f, n in zip(frames, nodes)]))
+        if anchor_cache_root is not None:
+            own = graph_cache_dir(anchor_frames, anchor_cache_root)
+            sources.append((own, [(f.name, f.name) for f in anchor_frames]))
+    geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress, sources)
     return index, torch.as_tensor(geometry)

@@ -87,7 +87,8 @@ def batch_from_items(parts: list, items) -> tuple[dict, list[list[str]]]:
     """The training batch of sampler items and, per window, its frame names.
 
     Nodes carry cached features, or images when the backbone is fine-tuned; with anchor picks the
-    batch has ``anchor_index [B,N]``, each node's anchor among the training frames (padding: 0)."""
+    batch has ``anchor_index [B,N]``, each node's anchor among the training frames (padding: 0), or
+    ``[B,N,k]`` with k picks per node (``part.anchor_draws``)."""
     frames, graphs, feats, norms, anchors, geometry = [], [], [], [], [], []
     for p, w, sel, pick in items:
         part = parts[p]
@@ -100,9 +101,10 @@ def batch_from_items(parts: list, items) -> tuple[dict, list[list[str]]]:
             feats.append(part.train_feats[torch.as_tensor(sel), torch.as_tensor(w)])
         norms.append(part.normalizer)
         if pick is not None:
-            anchors.append(torch.as_tensor(part.anchors[w, pick], dtype=torch.long))
+            rows = np.asarray(w).reshape((-1,) + (1,) * (np.ndim(pick) - 1))  # a list of picks per node: [n, k]
+            anchors.append(torch.as_tensor(part.anchors[rows, pick], dtype=torch.long))
             if part.anchor_geometry is not None:
-                geometry.append(torch.as_tensor(part.anchor_geometry[w, pick]))
+                geometry.append(torch.as_tensor(part.anchor_geometry[rows, pick]))
     batch = assemble_batch(frames, graphs, feats, norms)
     if anchors:
         batch["anchor_index"] = pad_nodes(anchors, batch["node_mask"].shape)

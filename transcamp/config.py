@@ -23,6 +23,8 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 # The network variants (paper Table 4 and the PoseNet floor) and the retrieval baseline.
 NETWORK_VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet")
+ANCHORS_OFF = ("model.anchor=none", "model.anchor_geometry=false", "model.anchor_triangulate=0")
+"""``--set`` overrides that turn a config's anchors off (an anchor bank holds one scene's training frames)."""
 VARIANTS = NETWORK_VARIANTS + ("retrieval",)
 # Variants that regress each image alone: no view graph, windows of one frame.
 SINGLE_IMAGE_VARIANTS = ("posenet", "retrieval")

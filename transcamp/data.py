@@ -77,6 +77,7 @@ class Part:
     validation: bool = False    # ``test`` holds out training frames (data.holdout_every), not the test split
     anchors: Any = None         # [M, K] anchor candidates of each training frame (model.anchor; anchors.py)
     anchor_geometry: Any = None  # [M, K, 8] their two-view geometry (model.anchor_geometry)
+    anchor_draws: int = 1       # candidates drawn per node and step (model.anchor_triangulate: that many)
 
 
 

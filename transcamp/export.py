@@ -111,9 +111,9 @@ def feed(inputs: List[torch.Tensor], net: "ExportedNetwork") -> List[torch.Tenso
 
 
 def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
-                   image_size: Tuple[int, int] | None = None, bank: int = 1, votes: int = 1) -> List[torch.Tensor]:
+                   image_size: Tuple[int, int] | None = None, bank: int = 1, per_node: int = 1) -> List[torch.Tensor]:
     """A deterministic random batch: symmetric random edges, last window padded by two nodes; each
-    node's ``votes`` anchors among ``bank`` training frames, with random two-view geometry."""
+    node's ``per_node`` anchors among ``bank`` training frames, with random two-view geometry."""
     g = torch.Generator().manual_seed(seed)
     sizes = [N] + [max(1, N - 2)] * (B - 1)
     node_mask = torch.zeros(B, N, dtype=torch.bool)
@@ -138,11 +138,11 @@ def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
         x = torch.rand(B, N, 3, h, w, generator=g) * 255
     else:
         x = torch.randn(B, N, feature_dim, generator=g)
-    anchor_index = torch.randint(0, max(1, bank), (B, N, votes), generator=g)
-    turn = 0.1 * torch.randn(B, N, votes, 4, generator=g)
+    anchor_index = torch.randint(0, max(1, bank), (B, N, per_node), generator=g)
+    turn = 0.1 * torch.randn(B, N, per_node, 4, generator=g)
     q_rel = nn.functional.normalize(torch.tensor([1.0, 0, 0, 0]) + turn, dim=-1)
-    direction = nn.functional.normalize(torch.randn(B, N, votes, 3, generator=g), dim=-1)
-    anchor_geom = torch.cat((q_rel, direction, torch.rand(B, N, votes, 1, generator=g)), -1)
+    direction = nn.functional.normalize(torch.randn(B, N, per_node, 3, generator=g), dim=-1)
+    anchor_geom = torch.cat((q_rel, direction, torch.rand(B, N, per_node, 1, generator=g)), -1)
     return [x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask, anchor_index, anchor_geom]
 
 
@@ -174,11 +174,12 @@ def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
 
 
 def _anchor_shape(run) -> dict:
-    """Bank size and votes of an anchored run (1 and 1 otherwise): what its anchor inputs index."""
+    """Bank size and anchors per node (``model.anchor_votes``, or ``anchor_triangulate`` when more) of an
+    anchored run (1 and 1 otherwise): what its anchor inputs index."""
     model = run.model
     if not getattr(model, "anchored", False):
-        return {"bank": 1, "votes": 1}
-    return {"bank": int(model.anchor_feat.shape[0]), "votes": int(model.anchor_votes)}
+        return {"bank": 1, "per_node": 1}
+    return {"bank": int(model.anchor_feat.shape[0]), "per_node": int(model.anchors_per_node())}
 
 
 def _corr_size(run) -> int:
@@ -420,7 +421,7 @@ def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int,
     worst = 0.0
     for k, (B, N) in enumerate(shapes):
         inputs = example_inputs(B, N, meta["feature_dim"], meta["corr_per_edge"], seed=k + 1, image_size=image_size,
-                                **{k_: v for k_, v in meta.get("anchors", {}).items() if k_ in ("bank", "votes")})
+                                **{k_: v for k_, v in meta.get("anchors", {}).items() if k_ in ("bank", "per_node")})
         ref = reference_outputs(net, inputs)
         got = fn(*feed(inputs, net))
         for r, g_ in zip(ref[:2], got[:2]):

@@ -213,6 +213,43 @@ def center_distance(t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
     return (t1 - t2).norm(dim=-1)
 
 
+def intersect_rays_tensor(origins: torch.Tensor, directions: torch.Tensor,
+                          weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Least-squares point nearest to weighted rays ``origins [...,k,3] + s directions``.
+
+    Returns ``(point [...,3], spread [...], ok [...])``. The point minimises
+    ``sum_j w_j |(I - u_j u_j^T)(c - o_j)|^2`` (``u_j`` the unit directions), solved in closed
+    form with the adjugate of the 3x3 normal matrix ``A`` (so that TorchScript and ONNX export
+    take it). ``spread`` is ``det(A) / (e2(A) sum_j w_j)``, ``e2`` the sum of ``A``'s principal 2x2
+    minors: about its smallest eigenvalue per unit weight, the mean squared sine between the rays
+    and their common axis (0 for parallel rays). ``ok``: total weight >= 2, ``spread > 1e-6``,
+    and the point in front of every weighted ray (positive depth). Where not ok the point is the
+    weighted mean of the origins. TorchScript-able; :func:`intersect_rays` takes numpy too.
+    """
+    eps = 1e-12  # (a local: TorchScript does not read module constants)
+    u = directions / (directions * directions).sum(-1, keepdim=True).sqrt().clamp_min(eps)
+    w = weights.to(origins.dtype)
+    eye = torch.eye(3, dtype=origins.dtype, device=origins.device)
+    proj = w[..., None, None] * (eye - u.unsqueeze(-1) * u.unsqueeze(-2))
+    A = proj.sum(-3)
+    b = (proj @ origins.unsqueeze(-1)).squeeze(-1).sum(-2)
+    r0, r1, r2 = A[..., 0, :], A[..., 1, :], A[..., 2, :]
+    adj = torch.stack((torch.cross(r1, r2, dim=-1), torch.cross(r2, r0, dim=-1), torch.cross(r0, r1, dim=-1)), -2)
+    det = (r0 * adj[..., 0, :]).sum(-1)
+    e2 = adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]
+    total = w.sum(-1)
+    spread = det / (e2 * total).clamp_min(eps)
+    safe = torch.where(det.abs() > eps, det, torch.ones_like(det))
+    point = (adj.transpose(-1, -2) @ b.unsqueeze(-1)).squeeze(-1) / safe.unsqueeze(-1)
+    depth = ((point.unsqueeze(-2) - origins) * u).sum(-1)
+    ok = (total >= 2.0) & (spread > 1e-6) & ((depth > 0) | (w <= 0)).all(-1)
+    mean = (w.unsqueeze(-1) * origins).sum(-2) / total.clamp_min(eps).unsqueeze(-1)
+    return torch.where(ok.unsqueeze(-1), point, mean), torch.where(ok, spread, torch.zeros_like(spread)), ok
+
+
+intersect_rays = _numpy_compatible(intersect_rays_tensor)
+
+
 # --------------------------------------------------------------------------- matrices
 
 

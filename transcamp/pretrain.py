@@ -21,7 +21,7 @@ import json
 import time
 from pathlib import Path
 
-from transcamp.config import load_config
+from transcamp.config import ANCHORS_OFF, load_config
 from transcamp.errors import TransCampError
 from transcamp.runs import checkpoint_step
 from transcamp.synth import synthesize
@@ -57,7 +57,7 @@ def pretrain_config(config: str, overrides: list[str], roots: list[Path], cache:
     the scene trained afterwards takes these weights with ``--set model.anchor=none`` too."""
     cfg = load_config(config, overrides)
     if cfg["model"].get("anchor", "none") != "none":  # anchors belong to one scene's training frames
-        cfg = load_config(cfg, ["model.anchor=none", "model.anchor_geometry=false"])
+        cfg = load_config(cfg, list(ANCHORS_OFF))
     cfg["data"] = [{"format": "7scenes", "root": str(r.absolute())} for r in roots]
     cfg = load_config(cfg, [f"cache.dir={cache.absolute()}"])
     steps = int(cfg["train"]["steps"])
@@ -73,7 +73,7 @@ def pretrain(out: str | Path, rooms: int, config: str = "synth", overrides: list
     rendered = time.perf_counter() - start
     cfg = pretrain_config(config, list(overrides or []), roots, out / "cache")
     run_dir = out / "run"
-    no_anchor = " --set model.anchor=none --set model.anchor_geometry=false"
+    no_anchor = "".join(f" --set {s}" for s in ANCHORS_OFF)
     if progress:
         print(f"pretrain: without anchors (one scene's training frames each); fine-tune with{no_anchor}", flush=True)
     done = checkpoint_step(run_dir)

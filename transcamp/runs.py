@@ -180,7 +180,7 @@ class Run:
             return None
         train = self.training_frames() if train_frames is None else list(train_frames)
         return query_anchors(self.model, frames, embeddings, train, self.cache_dir(cache_dir), self.config["graph"],
-                             progress)
+                             progress, anchor_cache_root=self.cache_dir())
 
     def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
                 progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -123,6 +123,23 @@ def test_settings_change_invalidates(frames, tmp_path):
     assert feats.feature_dir != a.feature_dir and feats.last_run["features_computed"] == 3
 
 
+def test_features_are_adopted_from_another_cache_of_the_same_settings(prepared, frames, tmp_path):
+    """``adopt_features``: a second cache takes the feature files of the same images under its own
+    names, so prepare extracts nothing; other settings, its own folder and files it has are skipped."""
+    cache, folder = prepared
+    renamed = [Frame(f"@q/{f.name}", f.image, f.sequence, f.index, f.K) for f in frames[:3]]
+    target = GraphCache(tmp_path, SETTINGS)
+    names = [(f.name, r.name) for f, r in zip(frames[:3], renamed)] + [("never/prepared.png", "@q/x.png")]
+    assert target.adopt_features(folder, names) == 3
+    assert target.adopt_features(folder, names) == 0                          # already there
+    assert GraphCache(tmp_path / "orb", GraphSettings(**{**SETTINGS.to_dict(), "features": "orb"})).adopt_features(
+        folder, names) == 0
+    assert cache.adopt_features(folder, [(f.name, f.name + "x") for f in frames]) == 0   # its own folder
+    again = prepare_frames(renamed, tmp_path, SETTINGS, k=1, progress=False)
+    assert again.last_run["features_computed"] == 0 and again.last_run["features_reused"] == 3
+    np.testing.assert_array_equal(again.keypoints(renamed[1].name).desc, cache.keypoints(frames[1].name).desc)
+
+
 def test_select_pairs_caps_and_modes():
     fs = [Frame(f"{s}/{i}", Path("x"), s, i) for s in ("a", "b") for i in range(6)]
     t = select_pairs(fs, "temporal", k=2)

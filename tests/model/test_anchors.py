@@ -247,3 +247,39 @@ def test_pair_geometry_reads_the_cached_two_view_pose(synth_scene, tmp_path):
     geo = anchored(bank=5, anchor_geometry=True)
     with pytest.raises(TransCampError, match="expected its 5 training frames, got 3"):
         query_anchors(geo, train[:2], torch.zeros(2, C), train[:3], tmp_path, cfg["graph"])
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")
+def test_triangulation_starts_the_centre_where_the_anchor_rays_meet():
+    """``anchor_triangulate``: with the head's last layer at zero the centre is the point the rays
+    from the anchors (each one's two-view direction turned by its rotation) meet at; a node whose
+    rays are parallel keeps each pass's anchor centre; training takes one pass, the first anchor."""
+    model = anchored(bank=12, anchor_frame="camera", anchor_geometry=True, anchor_triangulate=3, anchor_votes=2)
+    torch.nn.init.zeros_(model.abs_head.mlp[2].weight)
+    torch.nn.init.zeros_(model.abs_head.mlp[2].bias)
+    batch = random_batch(sizes=(4, 2), seed=8)
+    g = torch.Generator().manual_seed(2)
+    idx = torch.stack([torch.randperm(12, generator=g)[:3] for _ in range(8)]).reshape(2, 4, 3)
+    target = torch.randn(2, 4, 3, generator=g)
+    qa, ta = model.anchor_pose[idx, :4], model.anchor_pose[idx, 4:]
+    world = target.unsqueeze(-2) - ta
+    world[0, 0] = torch.tensor([0.0, 0.0, 1.0])                    # node (0, 0): three parallel rays
+    direction = torch.nn.functional.normalize((quat_to_matrix(qa).transpose(-1, -2) @ world.unsqueeze(-1))
+                                              .squeeze(-1), dim=-1)
+    geom = torch.cat((torch.tensor([1.0, 0, 0, 0]).expand(2, 4, 3, 4), direction, torch.full((2, 4, 3, 1), 0.5)), -1)
+    feed = dict(batch, anchor_index=idx, anchor_geom=geom)
+    out = model(feed)
+    mask = batch["node_mask"].clone()
+    mask[0, 0] = False
+    assert torch.allclose(out["t"][mask], target[mask], atol=1e-4)
+    assert torch.allclose(out["t"][0, 0], ta[0, 0, :2].mean(0), atol=1e-5)   # two votes, each its own centre
+    assert torch.allclose(torch.jit.script(model)(feed)["t"], out["t"], atol=1e-6)
+    model.train()
+    trained = model(feed)
+    assert torch.allclose(trained["t"][mask], target[mask], atol=1e-4)
+    assert torch.allclose(quat_to_matrix(trained["q"])[mask], quat_to_matrix(qa[..., 0, :])[mask], atol=1e-5)
+    with pytest.raises(TransCampError, match="triangulates from 3 anchors"):
+        model(dict(feed, anchor_index=idx[..., :2], anchor_geom=geom[..., :2, :]))
+    for kw in ({"anchor_geometry": True, "anchor_triangulate": 1}, {"anchor_triangulate": 3}):
+        with pytest.raises(TransCampError, match="anchor_triangulate"):
+            ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", **kw)

@@ -149,6 +149,10 @@ def test_anchored_run_resumes_exactly_and_predicts_from_its_bank(scene, tmp_path
     assert np.isfinite(ev.t).all() and len(ev.names) == len(parts[0].test)
     with pytest.raises(TransCampError, match="anchor_exclude"):
         load_config("synth", tiny_overrides(root, cache, "train.anchor_exclude=-1"))
+    triangulating = tiny_overrides(root, cache, "train.steps=1", "model.anchor=retrieval", "model.anchor_geometry=true",
+                                   "model.anchor_triangulate=3", "train.anchor_topk=2")
+    with pytest.raises(TransCampError, match="needs train.anchor_topk >= 3"):
+        train(load_config("synth", triangulating), tmp_path / "tri", progress=False)
 
 
 def test_run_folder_guards(scene, tmp_path):

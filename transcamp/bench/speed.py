@@ -58,7 +58,7 @@ import torch
 
 from transcamp.bench.refine_speed import format_refine, measure_refine
 from transcamp.cliargs import default_shared_data, parse_size
-from transcamp.config import DEFAULTS, load_config
+from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphSettings
@@ -287,8 +287,7 @@ def untrained_run(run_dir: Path, config: str, data_root: Path) -> Path:
 
     Without anchors (``model.anchor``): an untrained run has no training frames for a bank, so the
     localize figure leaves out the anchors' matching (``anchor_votes`` pairs per frame)."""
-    cfg = load_config(config, [f"data.root={data_root}", "train.steps=1", "model.anchor=none",
-                               "model.anchor_geometry=false"])
+    cfg = load_config(config, [f"data.root={data_root}", "train.steps=1", *ANCHORS_OFF])
     mc = model_config(cfg)
     dim = OUT_DIMS[cfg["backbone"]["name"]]
     net = build_network(cfg["model"]["variant"], mc, dim, cfg["backbone"])

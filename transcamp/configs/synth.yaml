@@ -5,9 +5,9 @@
 # Chosen on the synthetic scene (seeds 0-2, 4 x 100 frames, held-out sequence 4; see
 # docs/training.md "Synthetic-scene settings"): two-view edge initialisation, and regularisation
 # for a 300-frame training set (weight decay, dropout, augmented feature copies). Reversed
-# training windows and anchors (each node starts from its most similar training frame, matched
-# with it two-view) were chosen on validation walks (docs/training.md, "Levers on the synthetic
-# scene", "Anchors").
+# training windows and anchors (each node starts from its most similar training frames, matched
+# with them two-view, its centre where their rays meet) were chosen on validation walks
+# (docs/training.md, "Levers on the synthetic scene", "Anchors", "Triangulated anchors").
 data:
   format: 7scenes
   root: data/synth
@@ -33,6 +33,7 @@ model:
   anchor: retrieval   # pose parts start at the pose of the most similar training frame ...
   anchor_geometry: true  # ... turned by the two-view rotation of the pair, with its direction as input
   anchor_votes: 5     # prediction: the mean over the 5 most similar training frames as anchors
+  anchor_triangulate: 8  # the centre starts where the rays from the 8 most similar training frames meet
 optim:
   name: adamw
   lr_start: 1.0e-3
@@ -46,3 +47,4 @@ train:
   log_every: 50
   threads: 1        # the model is tiny: one CPU thread is faster than several (no sync overhead)
   reverse_windows: 0.5  # half the training windows run backwards: test walks may pass the other way
+  anchor_exclude: 2   # training anchors leave out the 2 frames either side in the frame's own walk

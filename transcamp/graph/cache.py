@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
+import os
 import re
 import signal
 import sys
@@ -44,7 +45,7 @@ from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.viewgraph import ViewGraph, build_graph
 from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
-from transcamp.io import write_atomic_json, write_atomic_npz
+from transcamp.io import write_atomic_bytes, write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
 CACHE_VERSION = 1
@@ -421,6 +422,26 @@ class GraphCache:
         return self.pair_path(a, b).exists()
 
     # features -------------------------------------------------------------
+    def adopt_features(self, source_dir: str | Path, names: Sequence[tuple[str, str]]) -> int:
+        """Take the feature files another graph cache folder already holds for the same images, so
+        that they are not extracted again: ``names`` are ``(name there, name here)`` pairs. Only
+        files of the same feature settings are taken (hard links, or copies across file systems);
+        frames this cache has already are left alone. Returns how many were taken."""
+        source = Path(source_dir) / self.feature_dir.name
+        if not source.is_dir() or source.resolve() == self.feature_dir.resolve():
+            return 0
+        taken = 0
+        for there, here in names:
+            src, dst = source / f"{_frame_key(there)}.npz", self.feature_path(here)
+            if dst.exists() or not src.is_file():
+                continue
+            try:
+                os.link(src, dst)
+            except OSError:
+                write_atomic_bytes(dst, src.read_bytes())
+            taken += 1
+        return taken
+
     def _checked_feature_path(self, name: str) -> Path:
         path = self.feature_path(name)
         if not path.exists():

@@ -29,7 +29,7 @@ from torch import nn
 
 from ..config import NETWORK_VARIANTS
 from ..errors import TransCampError
-from ..poses import quat_multiply_tensor
+from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
 from .graph_transformer import GraphTransformerLayer
 from .heads import AbsolutePoseHead, RelativePoseHead, unit_canonical
@@ -66,6 +66,7 @@ class ModelConfig:
     anchor_votes: int = 1                  # prediction: average over the anchors of the k nearest training frames
     anchor_frame: str = "camera"           # "camera" | "world": the frame of the regressed correction
     anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
+    anchor_triangulate: int = 0            # >= 2: centre starts where the rays from the k nearest anchors meet
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -92,6 +93,12 @@ class ModelConfig:
             raise TransCampError("model.anchor_geometry needs model.anchor: retrieval")
         if self.anchor_votes < 1:
             raise TransCampError(f"model.anchor_votes must be >= 1, got {self.anchor_votes}")
+        if self.anchor_triangulate < 0 or self.anchor_triangulate == 1:
+            raise TransCampError(f"model.anchor_triangulate must be 0 (off) or >= 2 anchors, got "
+                                 f"{self.anchor_triangulate}")
+        if self.anchor_triangulate and not self.anchor_geometry:
+            raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
+                                 "two-view directions from the anchors)")
         if self.attention_scope not in ("edges", "global"):
             raise TransCampError(f"unknown attention scope {self.attention_scope!r}: use edges or global")
         if self.hidden_dim % self.heads or self.hidden_dim % 2:
@@ -147,6 +154,10 @@ class TransCamP(nn.Module):
     ``cfg.anchor="retrieval"``: the model holds an anchor bank (:meth:`set_anchors`: training
     features and poses, saved with the weights) and starts each node's pose part at the pose of
     its anchor: ``batch["anchor_index"] [B,N]`` in training, else the nearest bank entry.
+    ``anchor_index [B,N,k]`` ranks k anchors per node: in evaluation the first ``anchor_votes``
+    each give one pass and the passes are averaged; in training only the first is the anchor.
+    ``cfg.anchor_triangulate``: the centre starts where the rays from the first
+    ``anchor_triangulate`` anchors meet (their two-view directions; :meth:`_triangulated`).
 
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
@@ -179,7 +190,9 @@ class TransCamP(nn.Module):
         self.anchor_votes = int(cfg.anchor_votes)
         self.camera_correction = self.anchored and cfg.anchor_frame == "camera"
         self.anchor_geometry = self.anchored and cfg.anchor_geometry
-        anchor_in = (cfg.input_dim if self.anchored else 0) + (4 if self.anchor_geometry else 0)
+        self.anchor_triangulate = int(cfg.anchor_triangulate) if self.anchor_geometry else 0
+        anchor_in = ((cfg.input_dim if self.anchored else 0) + (4 if self.anchor_geometry else 0)
+                     + (2 if self.anchor_triangulate else 0))
         self.node_in = None if posenet else nn.Linear(cfg.input_dim + anchor_in + 7, D)
         if self.anchored:
             self.register_buffer("anchor_feat", torch.zeros(0, cfg.input_dim))
@@ -225,6 +238,10 @@ class TransCamP(nn.Module):
                     setattr(self, name, torch.zeros_like(saved, device=getattr(self, name).device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+    def anchors_per_node(self) -> int:
+        """How many anchors a node ranks at prediction: ``anchor_votes``, or ``anchor_triangulate`` when more."""
+        return max(self.anchor_votes, self.anchor_triangulate)
+
     def nearest_anchors(self, x: torch.Tensor, k: int = 1) -> torch.Tensor:
         """``features [...,C] -> [...,k]`` indices of the most similar bank entries, best first
         (cosine, as the retrieval baseline; ``k`` is clipped to the bank's size)."""
@@ -234,14 +251,32 @@ class TransCamP(nn.Module):
         sim = F.normalize(x, dim=-1) @ F.normalize(bank, dim=-1).T
         return sim.topk(min(k, bank.shape[0]), dim=-1).indices
 
+    def _triangulated(self, idx: torch.Tensor, geom: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(centre [B,N,3], inputs [B,N,2])`` from anchors ``idx [B,N,k]`` and their geometry.
+
+        Each anchor with a verified two-view pose casts a ray from its centre along its direction to
+        the node, turned into the world by its rotation; the rays' least-squares meeting point
+        (:func:`~transcamp.poses.intersect_rays_tensor`) is the node's starting centre where it is
+        well posed (else each pass keeps its anchor's centre). ``inputs``: whether it was, and the
+        square root of the rays' spread (about the sine of the angle between them).
+        """
+        pose = self.anchor_pose[idx].to(geom.dtype)
+        direction = geom[..., 4:7]
+        valid = (geom[..., 7] > 0) & ((direction * direction).sum(-1) > 0.25)
+        rays = _quat_rotate(pose[..., :4], direction)
+        point, spread, ok = intersect_rays_tensor(pose[..., 4:], rays, valid.to(geom.dtype))
+        return point, torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt()), -1)
+
     def _anchor_inputs(self, idx: torch.Tensor, geom: Optional[torch.Tensor], x: torch.Tensor, keep: torch.Tensor,
-                       node_mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+                       node_mask: torch.Tensor, centre: Optional[Tuple[torch.Tensor, torch.Tensor]]
+                       ) -> Tuple[torch.Tensor, torch.Tensor]:
         """(extra node inputs, pose parts) of anchors ``idx [B,N]`` (and their geometry ``[B,N,8]``).
 
         The extra inputs are ``x - x_a`` and, with geometry, the unit direction from the anchor to
         the node (in the frame the correction is regressed in) and the pair's score; the pose part
         is the anchor's pose, its rotation turned by the two-view relative rotation when there is
-        one. Padded nodes get zeros and the identity.
+        one. ``centre`` (:meth:`_triangulated`) replaces the anchor's centre and adds its two
+        inputs. Padded nodes get zeros and the identity.
         """
         xa = self.anchor_feat[idx]
         if self.input_l2:
@@ -255,7 +290,11 @@ class TransCamP(nn.Module):
             else:
                 direction = _quat_rotate(qa, direction)
             extra = extra + [direction, geom[..., 7:].to(x.dtype)]
-            pose = torch.cat((unit_canonical(quat_multiply_tensor(qa, q_rel)), pose[..., 4:]), -1)
+            t = pose[..., 4:]
+            if centre is not None:
+                t = torch.where(centre[1][..., :1] > 0.5, centre[0].to(x.dtype), t)
+                extra = extra + [centre[1].to(x.dtype)]
+            pose = torch.cat((unit_canonical(quat_multiply_tensor(qa, q_rel)), t), -1)
         identity = _identity_pose(idx.shape[0], idx.shape[1], x)
         p = torch.where(node_mask.unsqueeze(-1), pose, identity)
         return torch.cat(extra, -1) * keep, p
@@ -308,7 +347,7 @@ class TransCamP(nn.Module):
             if self.anchor_geometry:
                 raise TransCampError("this model reads the two-view geometry of its anchors: pass anchor_index "
                                      "and anchor_geom (predict_frames(anchors=anchors.query_anchors(...)))")
-            ranked = self.nearest_anchors(x, self.anchor_votes)
+            ranked = self.nearest_anchors(x, self.anchors_per_node())
         elif ranked.dim() == 2:  # one anchor per node
             ranked = ranked.unsqueeze(-1)
             geom = geom.unsqueeze(-2) if geom is not None else None
@@ -317,20 +356,28 @@ class TransCamP(nn.Module):
                                  f"{node_shape} + (votes,)")
         if self.anchor_geometry and (geom is None or geom.shape[:3] != ranked.shape or geom.shape[3] != 8):
             raise TransCampError(f"batch anchor_geom must be anchor_index's shape {ranked.shape} + (8,)")
-        outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None)
-                for k in range(ranked.shape[-1])]
+        centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+        if self.anchor_triangulate > 0 and geom is not None:
+            if ranked.shape[-1] < self.anchor_triangulate:
+                raise TransCampError(f"this model triangulates from {self.anchor_triangulate} anchors per node, "
+                                     f"batch anchor_index has {ranked.shape[-1]}")
+            n = self.anchor_triangulate
+            centre = self._triangulated(ranked[..., :n], geom[..., :n, :])
+        passes = 1 if self.training else min(self.anchor_votes, ranked.shape[-1])
+        outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None,
+                                   centre) for k in range(passes)]
         return outs[0] if len(outs) == 1 else _average_outputs(outs)
 
     def _forward_once(self, batch: Dict[str, torch.Tensor], x: torch.Tensor, fmap: Optional[torch.Tensor],
-                      anchor_index: Optional[torch.Tensor], anchor_geom: Optional[torch.Tensor]
-                      ) -> Dict[str, torch.Tensor]:
+                      anchor_index: Optional[torch.Tensor], anchor_geom: Optional[torch.Tensor],
+                      centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
         node_mask = batch["node_mask"]
         B, N = x.shape[0], x.shape[1]
         keep = node_mask.unsqueeze(-1).to(x.dtype)
         extra: Optional[torch.Tensor] = None
         if anchor_index is not None:
             extra, p = self._anchor_inputs(anchor_index, anchor_geom if self.anchor_geometry else None, x, keep,
-                                           node_mask)
+                                           node_mask, centre)
         else:
             p = _identity_pose(B, N, x)
         x = x * keep

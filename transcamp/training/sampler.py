@@ -18,7 +18,8 @@ class WindowSampler:
     ``reverse`` is the probability that a window is given in reverse capture order: test walks
     may go either way through a scene, and the temporal layers should not learn the training
     walks' direction. With anchor candidates (``part.anchors [M,K]``, ``model.anchor``) each node
-    also draws which of its K candidates is its anchor. The state is just ``(epoch, position)``,
+    also draws which of its K candidates is its anchor (``part.anchor_draws`` distinct ones when
+    the model triangulates from several). The state is just ``(epoch, position)``,
     so a resumed run sees exactly the same windows.
     """
 
@@ -56,8 +57,7 @@ class WindowSampler:
             # no draw when off (such runs stay as they were) or for a one-frame window (nothing to turn)
             if self.reverse > 0 and len(w) > 1 and rng.random() < self.reverse:
                 w, sel = w[::-1], sel[::-1]
-            anchors = self.parts[p].anchors
-            pick = None if anchors is None else rng.integers(0, anchors.shape[1], size=len(w)).tolist()
+            pick = _anchor_picks(self.parts[p], len(w), rng)
             out.append((p, w, sel, pick))
         return out
 
@@ -79,3 +79,15 @@ class WindowSampler:
         self.epoch, self.pos, self.seed = int(state["epoch"]), int(state["pos"]), int(state["seed"])
         self._items = None
 
+
+
+def _anchor_picks(part, n: int, rng: np.random.Generator):
+    """Which of its anchor candidates each of a window's ``n`` nodes takes: one index per node, or
+    ``part.anchor_draws`` distinct ones (a list per node) when the model triangulates; None without
+    candidates."""
+    if part.anchors is None:
+        return None
+    k = part.anchors.shape[1]
+    if part.anchor_draws <= 1:
+        return rng.integers(0, k, size=n).tolist()
+    return np.argsort(rng.random((n, k)), axis=1)[:, :part.anchor_draws].tolist()

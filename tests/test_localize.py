@@ -77,6 +77,22 @@ def test_anchor_geometry_run_localizes_as_it_evaluates(tmp_path_factory, synth_s
     assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
 
 
+def test_anchor_start_script_scores_the_network_and_its_start(tmp_path_factory, synth_scene, capsys):
+    """``scripts/anchor_start.py``: the run as trained, then with its correction switched off."""
+    import runpy
+
+    run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
+                       "model.anchor_geometry=true", "model.anchor_triangulate=3", "model.anchor_frame=camera",
+                       "train.anchor_exclude=1", label="anchor-geometry")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "anchor_start.py"
+    runpy.run_path(str(script), run_name="anchor_start")["main"]([str(run_dir)])
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[1].startswith("network") and rows[2].startswith("start (correction off)") and rows[1] != rows[2]
+    with pytest.raises(SystemExit):
+        runpy.run_path(str(script), run_name="anchor_start")["main"]([str(tiny_run(tmp_path_factory, synth_scene,
+                                                                                  "transcamp"))])
+
+
 def test_folder_without_intrinsics(run_dir, query_folder, tmp_path):
     out = tmp_path / "noK.txt"
     localize(run_dir, query_folder, out, device="cpu", progress=False)

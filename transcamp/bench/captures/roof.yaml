@@ -7,6 +7,11 @@ format: nerf
 root: roof
 split: {every: 8}
 config: fox
+# triangulated anchors (docs/model.md, "Anchors"), chosen on this capture's validation split against
+# the plain network (BENCHMARKS.md, "Session 8"); every-k-th test frames sit next to training
+# frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
+overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
+            train.anchor_exclude=0]
 recall:
   translation: 0.25
   rotation_deg: 5.0

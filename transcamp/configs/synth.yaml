@@ -40,7 +40,7 @@ optim:
   lr_end: 1.0e-5
   weight_decay: 0.1
 train:
-  steps: 1000
+  steps: 500         # chosen on the validation walks (docs/training.md, "Triangulated anchors")
   batch: 8
   eval_every: 250
   checkpoint_every: 250

@@ -1,4 +1,4 @@
-"""How much a trained anchored run's network adds to its pose-part start (docs/training.md, "Anchors").
+"""How much a trained anchored run's network adds to its pose-part start (docs/training.md, "Triangulated anchors").
 
 Predicts a run's split twice: as trained, and with the pose head's correction switched off (its
 last layer zeroed), which returns exactly the pose part each node starts from: the anchor's

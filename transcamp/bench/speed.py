@@ -286,7 +286,7 @@ def untrained_run(run_dir: Path, config: str, data_root: Path) -> Path:
     """A run folder of the packaged ``config`` with untrained weights (for timing only).
 
     Without anchors (``model.anchor``): an untrained run has no training frames for a bank, so the
-    localize figure leaves out the anchors' matching (``anchor_votes`` pairs per frame)."""
+    localize figure leaves out the anchors' matching (``TransCamP.anchors_per_node()`` pairs per frame)."""
     cfg = load_config(config, [f"data.root={data_root}", "train.steps=1", *ANCHORS_OFF])
     mc = model_config(cfg)
     dim = OUT_DIMS[cfg["backbone"]["name"]]

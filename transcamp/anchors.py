@@ -147,7 +147,7 @@ def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, ca
         for folder, names in sources:
             target.adopt_features(folder, [(there, here) for there, here in names if here in frames])
     cache = prepare_graph_cache(list(frames.values()), cache_root, graph_cfg, progress=progress, pairs=wanted,
-                                summary=False)
+                                summary=False, keep=True)
     return pair_geometry(cache, pairs).reshape(index.shape[0], index.shape[1], GEOMETRY_DIM)
 
 

@@ -249,7 +249,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             features.wait()
             windows, _ = inference_windows(frames, window, skip, emb, unordered=not sequential)
             graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
-                                        pairs=window_pairs(frames, windows), summary=False)
+                                        pairs=window_pairs(frames, windows), summary=False, keep=True)
         q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
                                       progress=progress, unordered=not sequential, images=run.image_source(),
                                       anchors=run.anchors(frames, emb, cache_root, progress, train))

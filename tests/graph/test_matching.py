@@ -60,6 +60,22 @@ def test_mutual_matches_are_one_to_one(kitti):
     assert (np.diff(m[:, 0]) > 0).all()
 
 
+def test_mutual_matches_agree_with_opencv_brute_force(kitti):
+    """The same pairs as cv2.BFMatcher's two nearest neighbours, ratio test and mutual check."""
+    import cv2
+
+    _, _, kps = kitti
+    a, b = kps[0].desc, kps[2].desc
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    fwd = bf.knnMatch(a, b, k=2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(b, a)}
+    want = [(p[0].queryIdx, p[0].trainIdx) for p in fwd
+            if p[0].distance < 0.8 * p[1].distance and back[p[0].trainIdx] == p[0].queryIdx]
+    got = mutual_ratio_matches(a, b)
+    assert len(want) > 30
+    # (float32 distances from two formulas: a pair at the ratio's edge may fall either way)
+    assert len(set(map(tuple, got.tolist())) ^ set(want)) <= 2
+
 def test_self_match_scores_one(kitti):
     _, _, kps = kitti
     m = match_pair(kps[0], kps[0])
@@ -161,3 +177,23 @@ def test_ransac_failure_is_a_non_edge_not_a_crash(kitti, monkeypatch):
     for kwargs in ({}, {"K_i": K, "K_j": K}):
         m = match_pair(kp[0], kp[1], **kwargs)
         assert not m.is_edge and m.score == 0.0 and len(m.idx) == 0
+
+
+@pytest.mark.parametrize("case", ["kitti-1", "kitti-3", "fox-1", "fox-10"])
+def test_pose_from_essential_chooses_as_recover_pose(kitti, fox, case):
+    """The decomposition OpenCV's recoverPose picks, on real pairs with a baseline."""
+    import cv2
+
+    from transcamp.graph.matching import _to_normalized, pose_from_essential
+
+    name, j = case.split("-")
+    K, kps = (kitti[0], kitti[2]) if name == "kitti" else (fox[0], fox[3])
+    a, b = kps[0], kps[int(j)]
+    pairs = mutual_ratio_matches(a.desc, b.desc)
+    n_i = _to_normalized(a.xy[pairs[:, 0]], a.scaled_intrinsics(K))
+    n_j = _to_normalized(b.xy[pairs[:, 1]], b.scaled_intrinsics(K))
+    E, mask = cv2.findEssentialMat(n_i, n_j, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=1e-3)
+    inl = mask.ravel().astype(bool)
+    _, R_cv, t_cv, _ = cv2.recoverPose(E[:3], n_i[inl], n_j[inl], np.eye(3))
+    R, t = pose_from_essential(E[:3], n_i[inl], n_j[inl])
+    assert np.allclose(R, R_cv) and np.allclose(t, t_cv.ravel())

@@ -56,6 +56,20 @@ def test_graph_from_cache_equals_direct_computation(prepared, frames):
     assert GraphCache(d).graph(names).equals(direct)  # settings read back from current.json
 
 
+def test_kept_matches_are_those_on_disk_and_not_read_back(frames, tmp_path):
+    """keep=True answers from memory what it computed: the same graph as the files give."""
+    names = [f.name for f in frames[:4]]
+    kept = prepare_frames(frames[:4], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False, keep=True)
+    from_disk = GraphCache(tmp_path).graph(names)
+    for f in kept.match_dir.glob("*.npz"):
+        f.unlink()
+    assert kept.graph(names).equals(from_disk)
+    assert GraphCache(tmp_path).graph(names).num_edges == 0   # (the files are gone: not read back)
+    a, b = names[0], names[1]
+    m, back = kept.match(a, b), kept.match(b, a)
+    assert np.array_equal(back.idx, m.idx[:, ::-1]) and np.allclose(back.rel_init, m.rel_inverse)
+
+
 def test_pairs_not_computed_are_non_edges_and_order_is_respected(prepared, frames):
     cache, _ = prepared
     g = cache.graph([frames[0].name, frames[5].name])

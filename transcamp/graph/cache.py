@@ -183,6 +183,13 @@ def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, 
                 seconds=np.float64(sec), names=np.array([a, b]))
 
 
+def _pair_match(z) -> PairMatch:
+    """The :class:`PairMatch` of a match file's arrays (an open ``.npz`` or :func:`pair_arrays`' dict)."""
+    rel = z["rel_init"]
+    return PairMatch(z["idx"], z["xy_i"], z["xy_j"], int(z["num_inliers"]), int(z["num_matches"]),
+                     float(z["score"]), rel if rel.size else None)
+
+
 # --------------------------------------------------------------------------- process pool
 
 # Features and matching run in a pool of forked processes: fork copies the already imported
@@ -376,9 +383,13 @@ class GraphCache:
     """
 
     def __init__(
-        self, cache_dir: str | Path, settings: GraphSettings | None = None, keypoint_memo: int = 128
+        self, cache_dir: str | Path, settings: GraphSettings | None = None, keypoint_memo: int = 128,
+        keep_computed: bool = False,
     ):
+        """``keep_computed``: hold the matches :meth:`prepare` computes in memory, for a caller
+        that reads them back at once (``localize``: 1-2 ms a pair saved), as well as writing them."""
         self.root = Path(cache_dir)
+        self.keep_computed = keep_computed
         if settings is None:
             cur = self.root / "current.json"
             if not cur.exists():
@@ -492,29 +503,20 @@ class GraphCache:
         if not path.exists():
             return None
         with np.load(path) as z:
-            rel = z["rel_init"]
-            m = PairMatch(
-                z["idx"],
-                z["xy_i"],
-                z["xy_j"],
-                int(z["num_inliers"]),
-                int(z["num_matches"]),
-                float(z["score"]),
-                rel if rel.size else None,
-            )
-            sec = float(z["seconds"])
-        return m, sec
+            return _pair_match(z), float(z["seconds"])
 
     def match(self, a: str, b: str) -> PairMatch | None:
         """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed."""
         if (a, b) not in self._pairs:
             key = canonical(a, b)
-            r = self._read_pair(*key)
-            m = None if r is None else r[0]
-            self._pairs[key] = m
-            self._pair_seconds[key] = None if r is None else r[1]
-            # both directions are memoised: training windows ask for each pair many times
-            self._pairs[key[::-1]] = None if m is None else m.swapped()
+            if key not in self._pairs:
+                r = self._read_pair(*key)
+                self._pairs[key] = None if r is None else r[0]
+                self._pair_seconds[key] = None if r is None else r[1]
+            if key != (a, b):
+                # both directions are memoised: training windows ask for each pair many times
+                m = self._pairs[key]
+                self._pairs[(a, b)] = None if m is None else m.swapped()
         return self._pairs[(a, b)]
 
     # prepare --------------------------------------------------------------
@@ -568,6 +570,8 @@ class GraphCache:
                     write_atomic_npz(self.pair_path(a, b), **arrays)
                     for key in ((a, b), (b, a)):
                         self._pairs.pop(key, None)
+                    if self.keep_computed:
+                        self._pairs[(a, b)], self._pair_seconds[(a, b)] = _pair_match(arrays), float(arrays["seconds"])
                     bar.update()
                     if callback:
                         callback("pair", f"{a}|{b}")

@@ -42,17 +42,19 @@ def graph_cache_dir(frames: Sequence, cache_root: str | Path) -> Path:
 
 
 def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dict, progress: bool = True,
-                        pairs: Sequence[tuple[str, str]] | None = None, summary: bool = True) -> GraphCache:
+                        pairs: Sequence[tuple[str, str]] | None = None, summary: bool = True,
+                        keep: bool = False) -> GraphCache:
     """Features and matches of ``frames`` (one split) in the dataset's graph cache -> :class:`GraphCache`.
 
     Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` unless ``pairs`` names
     exactly the pairs to match (``localize``: only those its windows use). ``summary=False``
     skips the statistics (they read every feature and match file back: ~1 s per 100 frames).
+    ``keep``: the returned cache holds the matches it computed in memory (``GraphCache(keep_computed=)``).
     """
     return prepare_frames(frames, graph_cache_dir(frames, cache_root), graph_settings(graph_cfg),
                           pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg),
                           r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs,
-                          workers=graph_cfg.get("workers"), summary=summary)
+                          workers=graph_cfg.get("workers"), summary=summary, keep=keep)
 
 
 def prepare_frames(
@@ -67,6 +69,7 @@ def prepare_frames(
     selected: Sequence[tuple[str, str]] | None = None,
     workers: int | None = None,
     summary: bool = True,
+    keep: bool = False,
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
@@ -74,13 +77,13 @@ def prepare_frames(
     ``current.json`` in ``cache_dir``. The returned cache has
     ``pairs`` (selected) and ``summary`` (statistics) attributes. ``selected`` replaces the
     pair selection with an explicit list of frame-name pairs. ``workers``: processes for features
-    and matching (see :meth:`GraphCache.prepare`).
+    and matching (see :meth:`GraphCache.prepare`); ``keep``: see :class:`GraphCache` (``keep_computed``).
     """
     frames = list(frames)
     if not frames:
         raise TransCampError("prepare: no frames to prepare")
     settings = settings or GraphSettings()
-    cache = GraphCache(cache_dir, settings)
+    cache = GraphCache(cache_dir, settings, keep_computed=keep)
     cache.prepare(frames, [], progress=progress, callback=callback, workers=workers)
     if selected is None:
         need_glob = pairs == "retrieval" or (pairs == "temporal" and r > 0)

@@ -70,6 +70,21 @@ def test_kept_matches_are_those_on_disk_and_not_read_back(frames, tmp_path):
     assert np.array_equal(back.idx, m.idx[:, ::-1]) and np.allclose(back.rel_init, m.rel_inverse)
 
 
+def test_statistics_are_reused_until_something_is_computed(frames, tmp_path, monkeypatch):
+    first = prepare_frames(frames[:5], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)
+    calls = []
+    real = GraphCache.stats
+    monkeypatch.setattr(GraphCache, "stats", lambda self, *a: calls.append(1) or real(self, *a))
+    again = prepare_frames(frames[:5], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)
+    assert calls == [] and again.summary["last_run"]["pairs_reused"] == len(again.pairs)
+    assert {k: v for k, v in again.summary.items() if k != "last_run"} == \
+        {k: v for k, v in first.summary.items() if k != "last_run"}
+    prepare_frames(frames[:4], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)   # other frames
+    next(iter(again.match_dir.glob("*.npz"))).unlink()      # a pair computed again: summarised again
+    redone = prepare_frames(frames[:5], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)
+    assert len(calls) == 2 and redone.summary["last_run"]["pairs_computed"] == 1
+
+
 def test_pairs_not_computed_are_non_edges_and_order_is_respected(prepared, frames):
     cache, _ = prepared
     g = cache.graph([frames[0].name, frames[5].name])

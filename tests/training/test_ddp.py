@@ -19,7 +19,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _worker(rank: int, world: int, port: int, overrides: list[str], run_dir: str, out_dir: str) -> None:
+def _worker(rank: int, world: int, port: int, jobs: list[tuple[str, list[str], str]], out_dir: str) -> None:
+    """Each rank trains every job in turn, in one process group (spawning once for all of them)."""
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
@@ -28,29 +29,44 @@ def _worker(rank: int, world: int, port: int, overrides: list[str], run_dir: str
     from transcamp.config import load_config
     from transcamp.training.loop import train
 
-    result = train(load_config("synth", overrides), run_dir, progress=False)
-    torch.save({"state": result.model.state_dict(), "step": result.step}, Path(out_dir) / f"rank{rank}.pt")
+    for name, overrides, run_dir in jobs:
+        result = train(load_config("synth", overrides), run_dir, progress=False)
+        torch.save({"state": result.model.state_dict(), "step": result.step}, Path(out_dir) / f"{name}-rank{rank}.pt")
     dist.destroy_process_group()
 
 
-@pytest.mark.parametrize("steps, extra", [(6, ()), (2, ("backbone.freeze=partial",))], ids=["frozen", "fine-tuned"])
-def test_ddp_two_cpu_processes(synth_scene, tmp_path, steps, extra):
-    """Both ranks end with the same weights (with a fine-tuned backbone too: its gradients are
-    synchronised like the rest)."""
+CASES = {"frozen": (6, ()), "fine-tuned": (2, ("backbone.freeze=partial",))}
+
+
+@pytest.fixture(scope="module")
+def ddp_runs(synth_scene, tmp_path_factory):
+    """Both cases trained by two gloo processes, spawned once."""
     from transcamp.config import cache_root, load_config
     from transcamp.data import load_parts
 
-    overrides = tiny_overrides(synth_scene, synth_scene.parent / "train-cache", *extra, steps=steps)
-    cfg = load_config("synth", overrides)
-    load_parts(cfg, cache_root(cfg), "cpu", progress=False)  # warm the caches once
-    run_dir = tmp_path / "ddp"
-    mp.spawn(_worker, args=(2, _free_port(), overrides, str(run_dir), str(tmp_path)), nprocs=2, join=True)
-    a = torch.load(tmp_path / "rank0.pt", weights_only=False)
-    b = torch.load(tmp_path / "rank1.pt", weights_only=False)
+    out = tmp_path_factory.mktemp("ddp")
+    jobs = []
+    for name, (steps, extra) in CASES.items():
+        overrides = tiny_overrides(synth_scene, synth_scene.parent / "train-cache", *extra, steps=steps)
+        cfg = load_config("synth", overrides)
+        load_parts(cfg, cache_root(cfg), "cpu", progress=False)  # warm the caches once
+        jobs.append((name, overrides, str(out / name)))
+    mp.spawn(_worker, args=(2, _free_port(), jobs, str(out)), nprocs=2, join=True)
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_ddp_two_cpu_processes(ddp_runs, case):
+    """Both ranks end with the same weights (with a fine-tuned backbone too: its gradients are
+    synchronised like the rest)."""
+    steps, extra = CASES[case]
+    a = torch.load(ddp_runs / f"{case}-rank0.pt", weights_only=False)
+    b = torch.load(ddp_runs / f"{case}-rank1.pt", weights_only=False)
     assert a["step"] == b["step"] == steps
     for k in a["state"]:
         assert torch.equal(a["state"][k], b["state"][k]), k
     assert any(k.startswith("backbone.") for k in a["state"]) == bool(extra)
+    run_dir = ddp_runs / case
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert ckpt["step"] == steps
     for k, v in ckpt["model"].items():

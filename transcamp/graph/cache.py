@@ -7,6 +7,8 @@ Layout of one dataset's graph cache (``CACHE/<dataset>-<hash>/graph``, see ``io.
     matches-<mhash>/             one ``<sha1 of the pair>.npz`` per matched pair, edge or not
                                  (idx, xy_i, xy_j, num_inliers, num_matches, score, rel_init, seconds)
     matches-<mhash>/stats.json   graph statistics of the last prepare
+    stats/<key>.json             the statistics of each frame set and pair list summarised
+                                 (:meth:`GraphCache.cached_stats`)
 
 ``fhash`` hashes the feature settings, ``mhash`` the feature and matching settings, so changing the
 matcher keeps the features and changing anything gives new folders (old ones stay until deleted).
@@ -597,6 +599,31 @@ class GraphCache:
         return build_graph(sizes, matches, kc or self.settings.corr_per_edge, names)
 
     # statistics -----------------------------------------------------------
+    def cached_stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> tuple[dict, bool]:
+        """``(statistics, reused)``: :meth:`stats`, or those of the same frames (names and poses) and
+        pairs summarised before, when the last :meth:`prepare` computed nothing.
+
+        Training and evaluation prepare the same splits again and again, and the statistics read
+        every match file back (2-3 ms each: 4-6 s for 2,000 pairs). Match files never change once
+        written, and one that is missing is computed again, which recomputes the statistics.
+        """
+        digest = hashlib.sha1()
+        for f in frames:
+            digest.update(f.name.encode() + b"\0")
+            for v in (getattr(f, "q", None), getattr(f, "t", None)):
+                digest.update(b"-" if v is None else np.asarray(v, np.float64).tobytes())
+        digest.update("\n".join(f"{a}\0{b}" for a, b in pairs).encode())
+        path = self.root / "stats" / f"{self.settings.match_hash()}-{digest.hexdigest()[:20]}.json"
+        computed = self.last_run.get("features_computed", 1) or self.last_run.get("pairs_computed", 1)
+        if not computed and path.exists():
+            try:
+                return {**json.loads(path.read_text()), "last_run": self.last_run}, True
+            except ValueError:
+                pass  # (a damaged file: summarised again below)
+        st = self.stats(frames, pairs)
+        write_atomic_json(path, st, sort_keys=True)
+        return st, False
+
     def stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
         """Graph statistics over ``pairs``: degrees, m_ij and inliers of edges, times."""
         names = [f.name for f in frames]

@@ -73,7 +73,8 @@ def prepare_frames(
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
-    Resumable (existing results are reused); writes ``stats.json`` next to the matches and
+    Resumable (existing results are reused, the statistics too: :meth:`GraphCache.cached_stats`);
+    writes ``stats.json`` next to the matches and
     ``current.json`` in ``cache_dir``. The returned cache has
     ``pairs`` (selected) and ``summary`` (statistics) attributes. ``selected`` replaces the
     pair selection with an explicit list of frame-name pairs. ``workers``: processes for features
@@ -98,7 +99,7 @@ def prepare_frames(
     cache.pairs = selected
     cache.summary = {}
     if summary:
-        cache.summary = cache.stats(frames, selected)
+        cache.summary = cache.cached_stats(frames, selected)[0]
         write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True)
     write_atomic_json(cache.root / "current.json", {"settings": settings.to_dict()}, sort_keys=True)
     return cache

@@ -11,7 +11,7 @@ import pytest
 
 from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
-from transcamp.graph import cache as gc
+from transcamp.graph import workers as gc
 from transcamp.graph.cache import GraphCache, GraphSettings, select_pairs
 
 SETTINGS = GraphSettings(long_side=320, max_keypoints=256, two_view=True, corr_per_edge=8)
@@ -98,7 +98,7 @@ def test_fork_with_a_dropped_runtime_session_does_not_hang():
     script = textwrap.dedent("""
         import gc, io, warnings
         import numpy as np, torch
-        from transcamp.graph import cache
+        from transcamp.graph import workers as cache
         from transcamp.model.runtime import RuntimeBackbone
         warnings.simplefilter("ignore")
         class Tiny(torch.nn.Module):

@@ -19,110 +19,40 @@ to the dataset root), hence one cache folder per dataset.
 
 from __future__ import annotations
 
-import atexit
-import ctypes
-import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import re
-import signal
 import sys
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
-from transcamp.graph.features import METHODS, Keypoints, extract, load_gray
-from transcamp.graph.matching import PairMatch, match_pair
+from transcamp.graph.features import GLOBAL_SIZE, Keypoints
+from transcamp.graph.matching import PairMatch
+from transcamp.graph.settings import FEATURE_KEYS, GraphSettings
 from transcamp.graph.viewgraph import ViewGraph, build_graph
-from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
+from transcamp.graph.workers import (
+    PAIR_CHUNK,
+    feature_arrays,
+    features_task,
+    pair_arrays,
+    pair_match,
+    pairs_task,
+    read_keypoints,
+    resolve_workers,
+    worker_pool,
+)
 from transcamp.io import write_atomic_bytes, write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
-CACHE_VERSION = 1
-
-
 PAIR_MODES = ("temporal", "retrieval", "all")
-
-
-GLOBAL_SIZE = 16
-
-
-_FEATURE_KEYS = ("features", "max_keypoints", "long_side")
-_DEFAULT = DEFAULTS["graph"]
-
-
-@dataclass(frozen=True)
-class GraphSettings:
-    """Everything that changes the cached features, matches or assembled graphs."""
-
-    features: str = _DEFAULT["features"]
-    max_keypoints: int = _DEFAULT["max_keypoints"]
-    long_side: int | None = _DEFAULT["long_side"]
-    ratio: float = _DEFAULT["ratio"]
-    min_inliers: int = _DEFAULT["min_inliers"]
-    ransac: str = _DEFAULT["ransac"]
-    threshold: float = _DEFAULT["threshold"]
-    n_ref: int | None = _DEFAULT["n_ref"]
-    use_intrinsics: bool = _DEFAULT["use_intrinsics"]
-    two_view: bool = _DEFAULT["two_view"]
-    corr_per_edge: int = _DEFAULT["corr_per_edge"]
-
-    def __post_init__(self) -> None:
-        if self.features not in METHODS:
-            raise TransCampError(
-                f"--features: unknown method {self.features!r} (choose from {', '.join(METHODS)})"
-            )
-        if self.max_keypoints < 1:
-            raise TransCampError(f"--max-keypoints must be positive, got {self.max_keypoints}")
-        if not 0 < self.ratio <= 1:
-            raise TransCampError(f"--ratio must be in (0, 1], got {self.ratio}")
-        if self.min_inliers < 1:
-            raise TransCampError(f"--min-inliers must be positive, got {self.min_inliers}")
-        if self.corr_per_edge < 1:
-            raise TransCampError(f"corr_per_edge must be positive, got {self.corr_per_edge}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GraphSettings:
-        known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
-
-    def feature_hash(self) -> str:
-        return _hash({k: getattr(self, k) for k in _FEATURE_KEYS})
-
-    def match_hash(self) -> str:
-        d = self.to_dict()
-        d.pop("corr_per_edge")
-        return _hash(d)
-
-    def match_kwargs(self) -> dict:
-        return {
-            "ratio": self.ratio,
-            "min_inliers": self.min_inliers,
-            "two_view": self.two_view,
-            "ransac": self.ransac,
-            "threshold": self.threshold,
-            "n_ref": self.n_ref,
-        }
-
-
-def _hash(d: dict) -> str:
-    blob = json.dumps({"version": CACHE_VERSION, **d}, sort_keys=True)
-    return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
 def _frame_key(name: str) -> str:
@@ -134,162 +64,9 @@ def _pair_key(a: str, b: str) -> str:
     return hashlib.sha1(f"{a}\n{b}".encode()).hexdigest()[:24]
 
 
-def global_descriptor(kp_gray: np.ndarray) -> np.ndarray:
-    """Cheap global descriptor: 16x16 grey thumbnail, zero mean, unit norm (cosine = dot)."""
-
-    g = (
-        cv2.resize(kp_gray, (GLOBAL_SIZE, GLOBAL_SIZE), interpolation=cv2.INTER_AREA)
-        .astype(np.float32)
-        .ravel()
-    )
-    g -= g.mean()
-    return (g / max(float(np.linalg.norm(g)), 1e-6)).astype(np.float32)
-
-
 def canonical(a: str, b: str) -> tuple[str, str]:
     """The stored order of a pair (names sorted)."""
     return (a, b) if a <= b else (b, a)
-
-
-# --------------------------------------------------------------------------- one item (serial and pool alike)
-
-
-def feature_arrays(settings: GraphSettings, image: str | Path, name: str) -> dict[str, np.ndarray]:
-    """The feature file of one image: local features, global descriptor, time taken."""
-    t0 = time.perf_counter()
-    gray, scale = load_gray(image, settings.long_side)
-    kp = extract(gray, settings.features, settings.max_keypoints)
-    glob = global_descriptor(gray)
-    sec = time.perf_counter() - t0
-    return dict(xy=kp.xy, desc=kp.desc, size=np.array(kp.size, np.int64), scale=np.array(scale, np.float64),
-                response=kp.response, glob=glob, seconds=np.float64(sec), name=np.array(name))
-
-
-def read_keypoints(path: str | Path, method: str) -> Keypoints:
-    """The keypoints stored in a feature file."""
-    with np.load(path) as z:
-        return Keypoints(z["xy"], z["desc"], tuple(int(v) for v in z["size"]), tuple(float(v) for v in z["scale"]),
-                         method, z["response"])
-
-
-def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, K_b, a: str,
-                b: str) -> dict[str, np.ndarray]:
-    """The match file of frames ``a`` and ``b`` (canonical order): verified matches, score, time taken."""
-    use_k = settings.use_intrinsics and K_a is not None and K_b is not None
-    t0 = time.perf_counter()
-    m = match_pair(kp_a, kp_b, K_i=K_a if use_k else None, K_j=K_b if use_k else None, **settings.match_kwargs())
-    sec = time.perf_counter() - t0
-    rel = np.zeros(0, np.float32) if m.rel_init is None else m.rel_init
-    return dict(idx=m.idx, xy_i=m.xy_i, xy_j=m.xy_j, num_inliers=np.int64(m.num_inliers),
-                num_matches=np.int64(m.num_matches), score=np.float64(m.score), rel_init=rel,
-                seconds=np.float64(sec), names=np.array([a, b]))
-
-
-def _pair_match(z) -> PairMatch:
-    """The :class:`PairMatch` of a match file's arrays (an open ``.npz`` or :func:`pair_arrays`' dict)."""
-    rel = z["rel_init"]
-    return PairMatch(z["idx"], z["xy_i"], z["xy_j"], int(z["num_inliers"]), int(z["num_matches"]),
-                     float(z["score"]), rel if rel.size else None)
-
-
-# --------------------------------------------------------------------------- process pool
-
-# Features and matching run in a pool of forked processes: fork copies the already imported
-# modules (no worker imports torch again) and costs milliseconds; the workers never touch torch's
-# or the runtimes' thread pools, and each runs OpenCV and BLAS single-threaded (one process per
-# core instead of threads fighting over the cores). Workers only compute (the functions above);
-# the parent writes every file, in the serial order, so the cache, the callbacks and what an
-# interrupted prepare leaves behind are those of the serial path.
-
-PAIR_CHUNK = 4   # pairs per task: consecutive pairs share frames, a worker keeps their keypoints
-_POOL: list = []  # [(workers, Pool)] while a pool is open
-_WORKER_KP: OrderedDict[str, Keypoints] = OrderedDict()
-
-
-def resolve_workers(workers: int | None = None) -> int:
-    """Processes for features and matching: ``workers``, else ``$TRANSCAMP_WORKERS``, else the usable cores."""
-    return resolve_count(workers, ENV_WORKERS, "graph.workers")
-
-
-def _blas_threads(n: int) -> None:
-    """Limit OpenBLAS (numpy's matrix products) to ``n`` threads in this process, where it is found."""
-    libs = set()
-    try:
-        with open("/proc/self/maps") as fh:
-            for line in fh:
-                parts = line.split()
-                if len(parts) >= 6 and "openblas" in parts[-1].lower() and ".so" in parts[-1]:
-                    libs.add(parts[-1])
-    except OSError:
-        return
-    for lib in libs:
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:
-            continue
-        for symbol in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                       "openblas_set_num_threads64_", "openblas_set_num_threads"):
-            fn = getattr(handle, symbol, None)
-            if fn is not None:
-                fn(ctypes.c_int(n))
-                break
-
-
-def _init_worker() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which ends the pool
-    torch.set_num_threads(1)  # as DataLoader workers do (torch re-creates its pool after a fork)
-    _blas_threads(1)  # OpenBLAS shuts its threads down before a fork: safe to set here
-
-
-def _features_task(args: tuple) -> dict[str, np.ndarray]:
-    return feature_arrays(*args)
-
-
-def _worker_keypoints(path: str, method: str) -> Keypoints:
-    if path in _WORKER_KP:
-        _WORKER_KP.move_to_end(path)
-        return _WORKER_KP[path]
-    kp = _WORKER_KP[path] = read_keypoints(path, method)
-    while len(_WORKER_KP) > 32:
-        _WORKER_KP.popitem(last=False)
-    return kp
-
-
-def _pairs_task(args: tuple) -> list[dict[str, np.ndarray]]:
-    settings, jobs = args
-    done = []
-    for path_a, path_b, K_a, K_b, a, b in jobs:
-        kp_a, kp_b = _worker_keypoints(path_a, settings.features), _worker_keypoints(path_b, settings.features)
-        done.append(pair_arrays(settings, kp_a, kp_b, K_a, K_b, a, b))
-    return done
-
-
-def worker_pool(workers: int):
-    """The process pool of ``workers`` processes (kept open for the next prepare), or None: serial.
-
-    Serial where ``fork`` is not available (Windows) or on macOS, where forking a process that
-    loaded system frameworks is unsafe.
-    """
-    if workers <= 1 or "fork" not in mp.get_all_start_methods() or sys.platform == "darwin":
-        return None
-    if _POOL and _POOL[0][0] == workers:
-        return _POOL[0][1]
-    close_pool()
-    with fork_guard():
-        pool = mp.get_context("fork").Pool(workers, initializer=_init_worker)
-    _POOL.append((workers, pool))
-    return pool
-
-
-def close_pool() -> None:
-    """End the worker processes (also done at exit)."""
-    while _POOL:
-        _, pool = _POOL.pop()
-        pool.terminate()
-        pool.join()
-
-
-atexit.register(close_pool)
 
 
 class FeaturePrefetch:
@@ -404,7 +181,7 @@ class GraphCache:
         self.feature_dir = self.root / f"features-{settings.feature_hash()}"
         self.match_dir = self.root / f"matches-{settings.match_hash()}"
         try:
-            for d, keys in ((self.feature_dir, _FEATURE_KEYS), (self.match_dir, None)):
+            for d, keys in ((self.feature_dir, FEATURE_KEYS), (self.match_dir, None)):
                 d.mkdir(parents=True, exist_ok=True)
                 meta = d / "settings.json"
                 if not meta.exists():
@@ -505,7 +282,7 @@ class GraphCache:
         if not path.exists():
             return None
         with np.load(path) as z:
-            return _pair_match(z), float(z["seconds"])
+            return pair_match(z), float(z["seconds"])
 
     def match(self, a: str, b: str) -> PairMatch | None:
         """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed."""
@@ -551,7 +328,7 @@ class GraphCache:
             if pool is None:
                 results = (feature_arrays(self.settings, f.image, f.name) for f in todo_f)
             else:
-                results = pool.imap(_features_task, [(self.settings, str(Path(f.image).absolute()), f.name)
+                results = pool.imap(features_task, [(self.settings, str(Path(f.image).absolute()), f.name)
                                                      for f in todo_f])
             for f, arrays in zip(todo_f, results):
                 write_atomic_npz(self.feature_path(f.name), **arrays)
@@ -565,7 +342,7 @@ class GraphCache:
             else:
                 jobs = [self._pair_job(by_name[a], by_name[b]) for a, b in todo_p]
                 size = max(1, min(PAIR_CHUNK, len(jobs) // (2 * n_workers)))
-                chunks = pool.imap(_pairs_task, [(self.settings, jobs[i:i + size]) for i in range(0, len(jobs), size)])
+                chunks = pool.imap(pairs_task, [(self.settings, jobs[i:i + size]) for i in range(0, len(jobs), size)])
             done = iter(todo_p)
             for chunk in chunks:
                 for arrays, (a, b) in zip(chunk, done):
@@ -573,7 +350,7 @@ class GraphCache:
                     for key in ((a, b), (b, a)):
                         self._pairs.pop(key, None)
                     if self.keep_computed:
-                        self._pairs[(a, b)], self._pair_seconds[(a, b)] = _pair_match(arrays), float(arrays["seconds"])
+                        self._pairs[(a, b)], self._pair_seconds[(a, b)] = pair_match(arrays), float(arrays["seconds"])
                     bar.update()
                     if callback:
                         callback("pair", f"{a}|{b}")

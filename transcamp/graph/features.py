@@ -19,6 +19,7 @@ from transcamp.errors import TransCampError
 from transcamp.io import read_gray
 
 METHODS = ("sift", "orb")
+GLOBAL_SIZE = 16  # side of the thumbnail behind the global descriptor
 
 
 @dataclass
@@ -125,3 +126,15 @@ def extract_file(
     kp = extract(gray, method, max_keypoints)
     kp.scale = scale
     return kp
+
+
+def global_descriptor(kp_gray: np.ndarray) -> np.ndarray:
+    """Cheap global descriptor: 16x16 grey thumbnail, zero mean, unit norm (cosine = dot)."""
+
+    g = (
+        cv2.resize(kp_gray, (GLOBAL_SIZE, GLOBAL_SIZE), interpolation=cv2.INTER_AREA)
+        .astype(np.float32)
+        .ravel()
+    )
+    g -= g.mean()
+    return (g / max(float(np.linalg.norm(g)), 1e-6)).astype(np.float32)

@@ -1,0 +1,163 @@
+"""What one feature file or match file holds, computed alike in the parent and in the worker pool.
+
+:class:`transcamp.graph.cache.GraphCache` writes the files; the functions here compute their
+arrays (:func:`feature_arrays`, :func:`pair_arrays`) and read them (:func:`read_keypoints`,
+:func:`pair_match`), and :func:`worker_pool` runs them in forked processes.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import multiprocessing as mp
+import signal
+import sys
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from transcamp.graph.features import Keypoints, extract, global_descriptor, load_gray
+from transcamp.graph.matching import PairMatch, match_pair
+from transcamp.graph.settings import GraphSettings
+from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
+
+
+def feature_arrays(settings: GraphSettings, image: str | Path, name: str) -> dict[str, np.ndarray]:
+    """The feature file of one image: local features, global descriptor, time taken."""
+    t0 = time.perf_counter()
+    gray, scale = load_gray(image, settings.long_side)
+    kp = extract(gray, settings.features, settings.max_keypoints)
+    glob = global_descriptor(gray)
+    sec = time.perf_counter() - t0
+    return dict(xy=kp.xy, desc=kp.desc, size=np.array(kp.size, np.int64), scale=np.array(scale, np.float64),
+                response=kp.response, glob=glob, seconds=np.float64(sec), name=np.array(name))
+
+
+def read_keypoints(path: str | Path, method: str) -> Keypoints:
+    """The keypoints stored in a feature file."""
+    with np.load(path) as z:
+        return Keypoints(z["xy"], z["desc"], tuple(int(v) for v in z["size"]), tuple(float(v) for v in z["scale"]),
+                         method, z["response"])
+
+
+def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, K_b, a: str,
+                b: str) -> dict[str, np.ndarray]:
+    """The match file of frames ``a`` and ``b`` (canonical order): verified matches, score, time taken."""
+    use_k = settings.use_intrinsics and K_a is not None and K_b is not None
+    t0 = time.perf_counter()
+    m = match_pair(kp_a, kp_b, K_i=K_a if use_k else None, K_j=K_b if use_k else None, **settings.match_kwargs())
+    sec = time.perf_counter() - t0
+    rel = np.zeros(0, np.float32) if m.rel_init is None else m.rel_init
+    return dict(idx=m.idx, xy_i=m.xy_i, xy_j=m.xy_j, num_inliers=np.int64(m.num_inliers),
+                num_matches=np.int64(m.num_matches), score=np.float64(m.score), rel_init=rel,
+                seconds=np.float64(sec), names=np.array([a, b]))
+
+
+def pair_match(z) -> PairMatch:
+    """The :class:`PairMatch` of a match file's arrays (an open ``.npz`` or :func:`pair_arrays`' dict)."""
+    rel = z["rel_init"]
+    return PairMatch(z["idx"], z["xy_i"], z["xy_j"], int(z["num_inliers"]), int(z["num_matches"]),
+                     float(z["score"]), rel if rel.size else None)
+
+
+# --------------------------------------------------------------------------- process pool
+
+# Features and matching run in a pool of forked processes: fork copies the already imported
+# modules (no worker imports torch again) and costs milliseconds; the workers never touch torch's
+# or the runtimes' thread pools, and each runs OpenCV and BLAS single-threaded (one process per
+# core instead of threads fighting over the cores). Workers only compute (the functions above);
+# the parent writes every file, in the serial order, so the cache, the callbacks and what an
+# interrupted prepare leaves behind are those of the serial path.
+
+PAIR_CHUNK = 4   # pairs per task: consecutive pairs share frames, a worker keeps their keypoints
+_POOL: list = []  # [(workers, Pool)] while a pool is open
+_WORKER_KP: OrderedDict[str, Keypoints] = OrderedDict()
+
+
+def resolve_workers(workers: int | None = None) -> int:
+    """Processes for features and matching: ``workers``, else ``$TRANSCAMP_WORKERS``, else the usable cores."""
+    return resolve_count(workers, ENV_WORKERS, "graph.workers")
+
+
+def _blas_threads(n: int) -> None:
+    """Limit OpenBLAS (numpy's matrix products) to ``n`` threads in this process, where it is found."""
+    libs = set()
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                parts = line.split()
+                if len(parts) >= 6 and "openblas" in parts[-1].lower() and ".so" in parts[-1]:
+                    libs.add(parts[-1])
+    except OSError:
+        return
+    for lib in libs:
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for symbol in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                       "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(handle, symbol, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                break
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which ends the pool
+    torch.set_num_threads(1)  # as DataLoader workers do (torch re-creates its pool after a fork)
+    _blas_threads(1)  # OpenBLAS shuts its threads down before a fork: safe to set here
+
+
+def features_task(args: tuple) -> dict[str, np.ndarray]:
+    return feature_arrays(*args)
+
+
+def _worker_keypoints(path: str, method: str) -> Keypoints:
+    if path in _WORKER_KP:
+        _WORKER_KP.move_to_end(path)
+        return _WORKER_KP[path]
+    kp = _WORKER_KP[path] = read_keypoints(path, method)
+    while len(_WORKER_KP) > 32:
+        _WORKER_KP.popitem(last=False)
+    return kp
+
+
+def pairs_task(args: tuple) -> list[dict[str, np.ndarray]]:
+    settings, jobs = args
+    done = []
+    for path_a, path_b, K_a, K_b, a, b in jobs:
+        kp_a, kp_b = _worker_keypoints(path_a, settings.features), _worker_keypoints(path_b, settings.features)
+        done.append(pair_arrays(settings, kp_a, kp_b, K_a, K_b, a, b))
+    return done
+
+
+def worker_pool(workers: int):
+    """The process pool of ``workers`` processes (kept open for the next prepare), or None: serial.
+
+    Serial where ``fork`` is not available (Windows) or on macOS, where forking a process that
+    loaded system frameworks is unsafe.
+    """
+    if workers <= 1 or "fork" not in mp.get_all_start_methods() or sys.platform == "darwin":
+        return None
+    if _POOL and _POOL[0][0] == workers:
+        return _POOL[0][1]
+    close_pool()
+    with fork_guard():
+        pool = mp.get_context("fork").Pool(workers, initializer=_init_worker)
+    _POOL.append((workers, pool))
+    return pool
+
+
+def close_pool() -> None:
+    """End the worker processes (also done at exit)."""
+    while _POOL:
+        _, pool = _POOL.pop()
+        pool.terminate()
+        pool.join()
+
+
+atexit.register(close_pool)

@@ -398,7 +398,7 @@ class GraphCache:
             except ValueError:
                 pass  # (a damaged file: summarised again below)
         st = self.stats(frames, pairs)
-        write_atomic_json(path, st, sort_keys=True)
+        write_atomic_json(path, st)  # (in its own order, which the summary prints keep)
         return st, False
 
     def stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:

@@ -376,8 +376,8 @@ class GraphCache:
         return build_graph(sizes, matches, kc or self.settings.corr_per_edge, names)
 
     # statistics -----------------------------------------------------------
-    def cached_stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> tuple[dict, bool]:
-        """``(statistics, reused)``: :meth:`stats`, or those of the same frames (names and poses) and
+    def cached_stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
+        """:meth:`stats`, or those of the same frames (names and poses) and
         pairs summarised before, when the last :meth:`prepare` computed nothing.
 
         Training and evaluation prepare the same splits again and again, and the statistics read
@@ -391,15 +391,15 @@ class GraphCache:
                 digest.update(b"-" if v is None else np.asarray(v, np.float64).tobytes())
         digest.update("\n".join(f"{a}\0{b}" for a, b in pairs).encode())
         path = self.root / "stats" / f"{self.settings.match_hash()}-{digest.hexdigest()[:20]}.json"
-        computed = self.last_run.get("features_computed", 1) or self.last_run.get("pairs_computed", 1)
-        if not computed and path.exists():
+        computed = self.last_run.get("features_computed", 1) + self.last_run.get("pairs_computed", 1)
+        if computed == 0 and path.exists():
             try:
-                return {**json.loads(path.read_text()), "last_run": self.last_run}, True
+                return {**json.loads(path.read_text()), "last_run": self.last_run}
             except ValueError:
                 pass  # (a damaged file: summarised again below)
         st = self.stats(frames, pairs)
         write_atomic_json(path, st)  # (in its own order, which the summary prints keep)
-        return st, False
+        return st
 
     def stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
         """Graph statistics over ``pairs``: degrees, m_ij and inliers of edges, times."""

@@ -233,7 +233,7 @@ def match_pair(
         R, t = pose_from_essential(E, n_i[inl], n_j[inl])
 
         R_ij = R.T
-        t_ij = -R.T @ t.ravel()
+        t_ij = -R.T @ t
         t_ij = t_ij / max(np.linalg.norm(t_ij), 1e-12)
         rel = np.concatenate([matrix_to_quat(R_ij), t_ij]).astype(np.float32)
     idx = pairs[inl]

@@ -80,7 +80,6 @@ class WindowSampler:
         self._items = None
 
 
-
 def _anchor_picks(part, n: int, rng: np.random.Generator):
     """Which of its anchor candidates each of a window's ``n`` nodes takes: one index per node, or
     ``part.anchor_draws`` distinct ones (a list per node) when the model triangulates; None without

@@ -288,3 +288,25 @@ def test_stats_compare_two_view_poses_with_the_dataset(shared_data, tmp_path):
     assert tv["edges"] == 5
     assert tv["rotation_error_deg"]["q50"] < 0.5 and tv["direction_error_deg"]["q50"] < 5
     assert "two-view pose vs ground truth, 5 edges" in prep.format_stats(cache.summary)
+
+
+def test_matching_speed_script_times_every_stage(synth_scene, tmp_path, capsys):
+    """``scripts/matching_speed.py`` (docs/usage.md, "Matching, session 9") on a small prepared cache."""
+    import runpy
+
+    from transcamp.datasets import load_dataset
+
+    train = load_dataset("7scenes", synth_scene).split("train")[:12]
+    cache = prepare_frames(train, tmp_path / "graph", SETTINGS, pairs="temporal", k=3, progress=False)
+    script = Path(__file__).resolve().parents[2] / "scripts" / "matching_speed.py"
+    main = runpy.run_path(str(script), run_name="matching_speed")["main"]
+    main([str(cache.root), "--intrinsics", str(synth_scene / "intrinsics.txt"), "--pairs", "6"])
+    out = capsys.readouterr().out.splitlines()
+    times = {line.split()[0]: line.split()[1] for line in out[:-1]}
+    assert set(times) == {"sift_per_image", "nearest_neighbours", "cv2_bfmatcher", "pose_from_essential",
+                          "cv2_recover_pose", "match_pair", "read_match_file"}
+    assert all(float(v) > 0 for v in times.values())
+    assert out[-1].startswith("pose_from_essential chose recoverPose's pose on")
+    with pytest.raises(SystemExit, match="at least 8 feature files"):
+        few = prepare_frames(train[:3], tmp_path / "few", SETTINGS, pairs="temporal", k=1, progress=False)
+        main([str(few.root), "--intrinsics", str(synth_scene / "intrinsics.txt")])

@@ -1,10 +1,11 @@
 """Pairwise matching and geometric verification -> :class:`PairMatch` and the score ``m_ij``.
 
 Tentative matches are mutual nearest neighbours that pass Lowe's ratio test (L2 for SIFT by one
-matrix product — 4x faster than ``cv2.BFMatcher``, the same matches up to rounding at the ratio's
-edge — Hamming for ORB with ``cv2.BFMatcher``). They are verified by RANSAC on the essential
-matrix when both intrinsics are known (points normalised by ``K^-1``, so the two cameras may
-differ), else on the fundamental matrix (``USAC_MAGSAC`` by default, ``RANSAC`` on request).
+matrix product — 3-7x faster than ``cv2.BFMatcher`` (``scripts/matching_speed.py``), the same
+matches up to rounding at the ratio's edge — Hamming for ORB with ``cv2.BFMatcher``). They are
+verified by RANSAC on the essential matrix when both intrinsics are known (points normalised by
+``K^-1``, so the two cameras may differ), else on the fundamental matrix (``USAC_MAGSAC`` by
+default, ``RANSAC`` on request).
 
 Score: ``m_ij = min(1, inliers / n_ref)`` with ``n_ref = min(|kp_i|, |kp_j|)`` by default (or a fixed
 count): the fraction of the smaller image's keypoints that found a verified partner. It is monotone
@@ -150,7 +151,8 @@ def pose_from_essential(E: np.ndarray, n_i: np.ndarray, n_j: np.ndarray,
 
     The choice ``cv2.recoverPose`` makes (the same decompositions, ties to the first), with each
     point's two depths from the 2x2 least-squares system ``z_j x_j = z_i R x_i + t`` instead of
-    a 4x4 SVD per point and hypothesis: 4x faster on a few hundred inliers.
+    a 4x4 SVD per point and hypothesis: 0.3 against 2.6 ms on a few hundred inliers
+    (``scripts/matching_speed.py``).
     """
     R1, R2, t = cv2.decomposeEssentialMat(E)
     t = t.ravel()

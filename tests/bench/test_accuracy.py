@@ -72,7 +72,8 @@ def bench(data: Path, cap: str, out: Path, *extra: str) -> int:
 def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     data, cap = capture
     out = tmp_path / "acc"
-    assert bench(data, cap, out) == 0
+    assert bench(data, cap, out, "--jobs", "2") == 0
+    assert "runs, 2 at a time" in capsys.readouterr().out
     results = json.loads((out / "results.json").read_text())
     entry = results["captures"][cap]
     assert list(entry["variants"]) == VARIANTS
@@ -114,8 +115,19 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     assert bench(data, cap, out, "--set", "train.batch=3") == 2
     assert "--force" in capsys.readouterr().err
 
+    # one run at a time, in this process, trains the same network as the worker processes did
+    alone = tmp_path / "alone"
+    assert main(["bench", "accuracy", "--data", str(data), "--out", str(alone), "--captures", cap, "--variants",
+                 "transcamp", "--steps", "2", "--jobs", "1", "--cache", str(out / "cache"), *TINY]) == 0
+    one = json.loads((alone / cap / "transcamp-seed0" / "bench.json").read_text())
+    two = json.loads((out / cap / "transcamp-seed0" / "bench.json").read_text())
+    assert one["translation_errors"] == two["translation_errors"] and one["names"] == two["names"]
+    assert json.loads((alone / "results.json").read_text())["jobs"] == 1
 
-def test_bad_arguments_are_clear_errors():
+
+def test_bad_arguments_are_clear_errors(capsys):
+    assert main(["bench", "accuracy", "--jobs", "0"]) == 2
+    assert "--jobs must be positive" in capsys.readouterr().err
     with pytest.raises(TransCampError, match="unknown nope"):
         A._names("fox,nope", packaged_names(), "--captures")
     with pytest.raises(TransCampError, match="--seed"):

@@ -27,12 +27,14 @@ import math
 import shlex
 import shutil
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from transcamp.bench.captures import CaptureSpec, load_spec, packaged_names, training_spread
+from transcamp.bench.jobs import resolve_jobs, run_all
 from transcamp.cliargs import default_shared_data
 from transcamp.config import VARIANTS, load_config, needs_graph
 from transcamp.data import load_parts
@@ -298,8 +300,8 @@ def write_markdown(path: Path, results: dict) -> Path:
         "",
         f"Hardware: {hw['cpu']}, {hw['nproc']} cores, GPU: {hw['gpu'] or 'none'}; torch {hw['torch']} "
         f"with {hw['torch_threads']} thread(s); load average at the start {load}. "
-        f"Wall time of all stages: {results['seconds_total']:.0f} s "
-        f"(this invocation: {results['seconds_this_invocation']:.0f} s).",
+        f"Time of all stages, added up: {results['seconds_total']:.0f} s; this invocation: "
+        f"{results['seconds_this_invocation']:.0f} s of wall time, {results.get('jobs', 1)} run(s) at a time.",
         "",
         f"Seeds: {', '.join(map(str, seeds))}"
         + (" (each figure: mean ± std over the seeds' values)" if len(seeds) > 1 else "")
@@ -359,6 +361,7 @@ def command_line(args: argparse.Namespace, captures: list[str], variants: list[s
     parts += ["--device", args.device] if args.device != "auto" else []
     parts += ["--cache", str(args.cache)] if args.cache is not None else []
     parts += ["--threads", str(args.threads)] if args.threads != 1 else []
+    parts += ["--jobs", str(args.jobs)] if args.jobs is not None else []
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -424,6 +427,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="torch CPU threads (default 1: the models are tiny, and on shared cores several threads per "
         "process oversubscribe them: 100 kitti steps took 6 s with 1 thread, 122 s with 2 beside another job)",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs trained at once, each in its own process (default: one per --threads usable cores on the "
+        "CPU, 1 on a GPU); with several, no progress bars",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -463,18 +473,21 @@ def _prepare(cfg: dict, cache: Path, variants: list[str], device: str, progress:
     return parts, seconds
 
 
-def bench_capture(
-    args,
-    spec: CaptureSpec,
-    names: list[str],
-    variants: list[str],
-    seeds: list[int],
-    data: Path,
-    out: Path,
-    cache: Path,
-    counter: list[int],
-) -> dict:
-    """Caches, every variant and seed, and the CDF plot of one capture -> its results entry."""
+@dataclass
+class CapturePlan:
+    """One capture's results entry so far, and its runs: ``(variant, seed, bench_run's arguments)``."""
+
+    entry: dict
+    units: str
+    test_frames: int
+    recall_key: str
+    level_keys: list[str]
+    runs: list[tuple[str, int, tuple]] = field(default_factory=list)
+
+
+def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str], seeds: list[int], data: Path,
+                 out: Path, cache: Path) -> CapturePlan:
+    """Caches of one capture (prepared here, once for all variants), its entry and its runs."""
     capture = spec.name
 
     root = Path(spec.root) if Path(spec.root).is_absolute() else data / spec.root
@@ -520,50 +533,77 @@ def bench_capture(
         "budget": _budget(config("transcamp", seeds[0]), args.test_skip),
         "variants": {},
     }
+    plan = CapturePlan(entry, part.units, len(part.test), th.key, [t.key for t in levels])
     del parts
-    curves = {}
     for variant in variants:
-        records = []
         base, refine = variant.removesuffix(REFINE_SUFFIX), variant.endswith(REFINE_SUFFIX)
         for seed in seeds[:1] if base == "retrieval" else seeds:
-            counter[0] += 1
             run_dir = out / capture / (base if base == "retrieval" else f"{base}-seed{seed}")
-            print(
-                f"[bench accuracy] ({counter[0]}/{counter[1]}) {capture} {variant} seed {seed}: {run_dir}",
-                flush=True,
-            )
-            record, reused = bench_run(
-                config(base, seed), run_dir, thresholds, args.device, args.force, progress, args.test_skip, refine
-            )
-            s = record["summary"]
-            print(
-                f"[bench accuracy]   {'reused' if reused else 'done'}: median "
-                f"{s['median_translation_error']:.3f} {part.units}, {s['median_rotation_error_deg']:.2f} deg "
-                f"(train {record['train_seconds']:.0f} s, eval {record['eval_seconds']:.0f} s)",
-                flush=True,
-            )
-            records.append(record)
-        entry["variants"][variant] = aggregate(records, th.key, [t.key for t in levels])
+            plan.runs.append((variant, seed, (config(base, seed), run_dir, thresholds, args.device, args.force,
+                                              progress, args.test_skip, refine)))
+    return plan
+
+
+def finish_capture(plan: CapturePlan, records: dict[tuple[str, int], dict], out: Path, capture: str,
+                   validation: bool, seeds: list[int]) -> dict:
+    """Aggregate one capture's runs and plot its CDF -> its results entry."""
+    entry, curves = plan.entry, {}
+    for variant in dict.fromkeys(v for v, _, _ in plan.runs):
+        mine = [records[(variant, seed)] for v, seed, _ in plan.runs if v == variant]
+        entry["variants"][variant] = aggregate(mine, plan.recall_key, plan.level_keys)
         curves[variant] = (
-            np.concatenate([r["translation_errors"] for r in records]),
-            np.concatenate([r["rotation_errors_deg"] for r in records]),
+            np.concatenate([r["translation_errors"] for r in mine]),
+            np.concatenate([r["rotation_errors_deg"] for r in mine]),
         )
-    title = f"{capture}: {'validation' if args.validation else 'test'} errors, {len(part.test)} frames" + (
+    title = f"{capture}: {'validation' if validation else 'test'} errors, {plan.test_frames} frames" + (
         f" x {len(seeds)} seeds" if len(seeds) > 1 else ""
     )
-    entry["cdf"] = str(plot_cdf(out / f"{capture}_cdf.png", curves, units=part.units, title=title))
-    entry["seconds"] = prepare_seconds + sum(
+    entry["cdf"] = str(plot_cdf(out / f"{capture}_cdf.png", curves, units=plan.units, title=title))
+    entry["seconds"] = entry["prepare_seconds"] + sum(
         v["train_seconds"] + v["eval_seconds"] for v in entry["variants"].values()
     )
     return entry
 
 
+def run_plans(plans: dict[str, CapturePlan], jobs: int, threads: int) -> dict[str, dict]:
+    """Train and score every planned run, ``jobs`` at a time (:mod:`transcamp.bench.jobs`); the
+    ``+refine`` runs after the others, since they score runs trained by those."""
+    order = [(capture, *run) for refine in (False, True) for capture, plan in plans.items()
+             for run in plan.runs if run[2][-1] is refine]
+    if jobs > 1:  # (several runs at once: no progress bars, one line as each ends)
+        order = [(c, v, s, (*a[:5], False, *a[6:])) for c, v, s, a in order]
+        print(f"[bench accuracy] {len(order)} runs, {jobs} at a time", flush=True)
+    count = [0]
+
+    def started(i: int) -> None:
+        capture, variant, seed, call = order[i]
+        if jobs <= 1:
+            print(f"[bench accuracy] ({i + 1}/{len(order)}) {capture} {variant} seed {seed}: {call[1]}", flush=True)
+
+    def finished(i: int, result) -> None:
+        capture, variant, seed, call = order[i]
+        record, reused = result
+        count[0] += 1
+        s = record["summary"]
+        where = "" if jobs <= 1 else f"({count[0]}/{len(order)}) {capture} {variant} seed {seed} "
+        print(
+            f"[bench accuracy]   {where}{'reused' if reused else 'done'}: median "
+            f"{s['median_translation_error']:.3f} {plans[capture].units}, {s['median_rotation_error_deg']:.2f} deg "
+            f"(train {record['train_seconds']:.0f} s, eval {record['eval_seconds']:.0f} s)",
+            flush=True,
+        )
+
+    results = run_all(bench_run, [call for *_, call in order], jobs, threads, started, finished)
+    records: dict[str, dict] = {c: {} for c in plans}
+    for (capture, variant, seed, _), (record, _) in zip(order, results):
+        records[capture][(variant, seed)] = record
+    return records
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    specs = [load_spec(n) for n in _names(args.captures, packaged_names(), "--captures")] if args.captures or \
-        not args.specs else []
-    if not specs and not args.specs:
-        specs = [load_spec(n) for n in DEFAULT_CAPTURES.split(",")]
+    packaged = args.captures if args.captures is not None else None if args.specs else DEFAULT_CAPTURES
+    specs = [load_spec(n) for n in _names(packaged, packaged_names(), "--captures")] if packaged is not None else []
     specs += [load_spec(p) for p in args.specs]
     captures = [s.name for s in specs]
     if len(set(captures)) != len(captures):
@@ -576,6 +616,9 @@ def run(args: argparse.Namespace) -> int:
             raise TransCampError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if args.threads < 1:
         raise TransCampError(f"--threads must be positive, got {args.threads}")
+    if args.jobs is not None and args.jobs < 1:
+        raise TransCampError(f"--jobs must be positive, got {args.jobs}")
+    jobs = resolve_jobs(args.jobs, args.threads, args.device)
     torch.set_num_threads(args.threads)
     data = (args.data or default_shared_data()).resolve()
     out = args.out.resolve()
@@ -588,10 +631,11 @@ def run(args: argparse.Namespace) -> int:
         "validation": bool(args.validation),
         "captures": {},
     }
-    counter = [0, len(captures) * sum(1 if v.startswith("retrieval") else len(seeds) for v in variants)]
-    for spec in specs:
-        results["captures"][spec.name] = bench_capture(args, spec, captures, variants, seeds, data, out, cache,
-                                                       counter)
+    plans = {spec.name: plan_capture(args, spec, captures, variants, seeds, data, out, cache) for spec in specs}
+    records = run_plans(plans, jobs, args.threads)
+    for name, plan in plans.items():
+        results["captures"][name] = finish_capture(plan, records[name], out, name, args.validation, seeds)
+    results["jobs"] = jobs
     results["seconds_total"] = sum(c["seconds"] for c in results["captures"].values())
     results["seconds_this_invocation"] = time.perf_counter() - started
     (out / "results.json").write_text(json.dumps(json_safe(results), indent=2) + "\n")

@@ -37,7 +37,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.features import GLOBAL_SIZE, Keypoints
 from transcamp.graph.matching import PairMatch
 from transcamp.graph.settings import FEATURE_KEYS, GraphSettings
-from transcamp.graph.viewgraph import ViewGraph, build_graph
+from transcamp.graph.viewgraph import FIELDS, ViewGraph, build_graph
 from transcamp.graph.workers import (
     PAIR_CHUNK,
     feature_arrays,
@@ -46,6 +46,7 @@ from transcamp.graph.workers import (
     pair_match,
     pairs_task,
     read_keypoints,
+    read_match_file,
     resolve_workers,
     worker_pool,
 )
@@ -53,6 +54,7 @@ from transcamp.io import write_atomic_bytes, write_atomic_json, write_atomic_npz
 from transcamp.poses import quat_angle, relative_qt
 
 PAIR_MODES = ("temporal", "retrieval", "all")
+GRAPH_MEMO = 4096  # windows GraphCache.graph keeps (8 KB each at 4 frames and 32 correspondences)
 
 
 def _frame_key(name: str) -> str:
@@ -194,6 +196,7 @@ class GraphCache:
         self._sizes: dict[str, tuple[int, int]] = {}
         self._pairs: dict[tuple[str, str], PairMatch | None] = {}
         self._pair_seconds: dict[tuple[str, str], float | None] = {}
+        self._graphs: OrderedDict[tuple, ViewGraph] = OrderedDict()
         self.last_run: dict = {}
         self.pairs: list[tuple[str, str]] = []
         self.summary: dict = {}
@@ -278,11 +281,7 @@ class GraphCache:
         return pair_arrays(self.settings, self.keypoints(a.name), self.keypoints(b.name), a.K, b.K, a.name, b.name)
 
     def _read_pair(self, a: str, b: str) -> tuple[PairMatch, float] | None:
-        path = self.pair_path(a, b)
-        if not path.exists():
-            return None
-        with np.load(path) as z:
-            return pair_match(z), float(z["seconds"])
+        return read_match_file(self.pair_path(a, b))
 
     def match(self, a: str, b: str) -> PairMatch | None:
         """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed."""
@@ -347,6 +346,7 @@ class GraphCache:
             for chunk in chunks:
                 for arrays, (a, b) in zip(chunk, done):
                     write_atomic_npz(self.pair_path(a, b), **arrays)
+                    self._graphs.clear()
                     for key in ((a, b), (b, a)):
                         self._pairs.pop(key, None)
                     if self.keep_computed:
@@ -364,7 +364,16 @@ class GraphCache:
         return self.last_run
 
     def graph(self, names: Sequence[str], kc: int | None = None) -> ViewGraph:
-        """The window of frames ``names`` (in this order); pairs never matched are non-edges."""
+        """The window of frames ``names`` (in this order); pairs never matched are non-edges.
+
+        Windows are remembered (up to :data:`GRAPH_MEMO` of them, until a pair is computed again):
+        training draws the same few hundred windows every epoch, and assembling one costs 0.6 ms.
+        The graphs returned are shared, so they are read, never written."""
+        key = (tuple(names), kc)
+        g = self._graphs.get(key)
+        if g is not None:
+            self._graphs.move_to_end(key)
+            return g
         names = list(names)
         sizes = [self.size(n) for n in names]
         matches = {}
@@ -373,7 +382,12 @@ class GraphCache:
                 m = self.match(names[i], names[j])
                 if m is not None:
                     matches[(i, j)] = m
-        return build_graph(sizes, matches, kc or self.settings.corr_per_edge, names)
+        g = self._graphs[key] = build_graph(sizes, matches, kc or self.settings.corr_per_edge, names)
+        for f in FIELDS:
+            getattr(g, f).flags.writeable = False
+        while len(self._graphs) > GRAPH_MEMO:
+            self._graphs.popitem(last=False)
+        return g
 
     # statistics -----------------------------------------------------------
     def cached_stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:

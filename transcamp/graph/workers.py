@@ -2,7 +2,7 @@
 
 :class:`transcamp.graph.cache.GraphCache` writes the files; the functions here compute their
 arrays (:func:`feature_arrays`, :func:`pair_arrays`) and read them (:func:`read_keypoints`,
-:func:`pair_match`), and :func:`worker_pool` runs them in forked processes.
+:func:`pair_match`, :func:`read_match_file`), and :func:`worker_pool` runs them in forked processes.
 """
 
 from __future__ import annotations
@@ -61,6 +61,44 @@ def pair_match(z) -> PairMatch:
     rel = z["rel_init"]
     return PairMatch(z["idx"], z["xy_i"], z["xy_j"], int(z["num_inliers"]), int(z["num_matches"]),
                      float(z["score"]), rel if rel.size else None)
+
+
+MATCH_MEMO_BYTES = 256 << 20  # match files read are kept in memory up to this many bytes of arrays
+_MATCH_MEMO: OrderedDict[tuple, tuple[PairMatch, float]] = OrderedDict()
+_MATCH_MEMO_SIZE = [0]
+
+
+def _match_nbytes(m: PairMatch) -> int:
+    return m.idx.nbytes + m.xy_i.nbytes + m.xy_j.nbytes + 256
+
+
+def read_match_file(path: Path) -> tuple[PairMatch, float] | None:
+    """The match and its seconds of a match file, None when there is none.
+
+    Kept in a process-wide memory (least recently used first out, up to :data:`MATCH_MEMO_BYTES`),
+    keyed by the file's path, size and modification time: a benchmark trains a dozen runs of one
+    capture in one process, and each run's caches and anchors would read the same files again
+    (2-3 ms each: 7-10 s a run on roof's 2,400 pairs).
+    """
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    hit = _MATCH_MEMO.get(key)
+    if hit is not None:
+        _MATCH_MEMO.move_to_end(key)
+        return hit
+    with np.load(path) as z:
+        hit = pair_match(z), float(z["seconds"])
+    for arr in (hit[0].idx, hit[0].xy_i, hit[0].xy_j, hit[0].rel_init):
+        if arr is not None:
+            arr.flags.writeable = False  # (shared by every reader of the file)
+    _MATCH_MEMO[key] = hit
+    _MATCH_MEMO_SIZE[0] += _match_nbytes(hit[0])
+    while _MATCH_MEMO_SIZE[0] > MATCH_MEMO_BYTES and _MATCH_MEMO:
+        _MATCH_MEMO_SIZE[0] -= _match_nbytes(_MATCH_MEMO.popitem(last=False)[1][0])
+    return hit
 
 
 # --------------------------------------------------------------------------- process pool

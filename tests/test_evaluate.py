@@ -11,7 +11,13 @@ import pytest
 from helpers import tiny_run
 
 from transcamp import cli
+from transcamp.config import data_sections
+from transcamp.datasets import load_section
 from transcamp.evaluate import evaluate_run, graph_statistics, surviving_edges
+from transcamp.graph.cache import GraphCache
+from transcamp.graph.prepare import graph_cache_dir, neighbour_count
+from transcamp.predict import inference_windows, window_pairs
+from transcamp.runs import load_run
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +71,12 @@ def test_eval_skip_changes_the_windows(run_dir, tmp_path, capsys):
     two = evaluate_run(run_dir, out_dir=tmp_path / "s2", device="cpu", graph_plot=False, progress=False, skip=2)
     assert one.summary["skip"] == 1 and two.summary["skip"] == 2 and two.names == one.names
     assert not np.allclose(one.t, two.t)  # other windows, other graphs, other poses
+    run = load_run(run_dir)   # every pair the skip-2 windows read was matched
+    test = load_section(data_sections(run.config)[0]).split("test")
+    cache = GraphCache(graph_cache_dir(test, run.cache_dir()))
+    wanted = window_pairs(test, inference_windows(test, run.window_size, 2)[0])
+    assert (run.window_size - 1) * 2 > neighbour_count(run.config["graph"])   # (beyond the training pairs)
+    assert all(cache.has_pair(a, b) for a, b in wanted)
     assert "frames with skip 2;" in (tmp_path / "s2" / "predictions.txt").read_text().splitlines()[0]
     assert cli.main(["eval", "--run", str(run_dir), "--skip", "0", "--quiet"]) == 2
     assert "--skip" in capsys.readouterr().err

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import runpy
 import shutil
 from pathlib import Path
 
@@ -86,3 +88,16 @@ def test_wrong_structure_and_garbage_are_named(run_dir, tmp_path):
     torch.save(ckpt, bad / "checkpoint.pt")
     with pytest.raises(TransCampError, match="checkpoint format 1"):
         load_run(bad, option="--checkpoint")
+
+
+def test_training_speed_script_times_each_saving(run_dir, tmp_path, capsys):
+    """``scripts/training_speed.py`` (BENCHMARKS.md, "Session 10") on a trained run."""
+    script = Path(__file__).resolve().parents[1] / "scripts" / "training_speed.py"
+    main = runpy.run_path(str(script), run_name="training_speed")["main"]
+    main([str(run_dir), "--steps", "3", "--out", str(tmp_path / "speed.json")])
+    out = json.loads((tmp_path / "speed.json").read_text())
+    assert out == json.loads(capsys.readouterr().out)
+    assert out["optimizer"]["tensors"] > 10 and out["optimizer"]["fused_ms"] > 0
+    assert out["match_files"]["files"] > 0 and out["window_graphs"]["windows"] == 200
+    assert all(v > 0 for part in ("match_files", "window_graphs") for k, v in out[part].items() if k.endswith("ms")
+               or k.endswith("window"))

@@ -26,7 +26,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
 from transcamp.model.build import model_from_checkpoint
-from transcamp.predict import predict_frames
+from transcamp.predict import inference_windows, predict_frames, window_pairs
 from transcamp.preprocess import PoseNormalizer
 
 CHECKPOINT_FORMAT = 2
@@ -190,10 +190,14 @@ class Run:
         ``skip`` the run's ``graph.skip`` (windows take every skip-th frame of ``frames``).
         """
         emb = self.embeddings(frames, device, cache_dir, progress)
-        graph = self.graph_cache(frames, cache_dir, progress)
+        skip = self.skip if skip is None else int(skip)
+        graph = None
+        if self.uses_graph:  # (only the pairs its windows read are matched)
+            windows, _ = inference_windows(frames, self.window_size, skip, emb, self.unordered)
+            graph = self.graph_cache(frames, cache_dir, progress, pairs=window_pairs(frames, windows))
         model = self.model.to(device)
         return predict_frames(model, frames, graph, emb, normalizer if normalizer is not None else self.normalizer,
-                              self.window_size, self.skip if skip is None else int(skip), device, progress=progress,
+                              self.window_size, skip, device, progress=progress,
                               unordered=self.unordered, images=self.image_source(),
                               anchors=self.anchors(frames, emb, cache_dir, progress))
 

@@ -72,8 +72,7 @@ def bench(data: Path, cap: str, out: Path, *extra: str) -> int:
 def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     data, cap = capture
     out = tmp_path / "acc"
-    assert bench(data, cap, out, "--jobs", "2") == 0
-    assert "runs, 2 at a time" in capsys.readouterr().out
+    assert bench(data, cap, out, "--jobs", "1") == 0
     results = json.loads((out / "results.json").read_text())
     entry = results["captures"][cap]
     assert list(entry["variants"]) == VARIANTS
@@ -115,14 +114,16 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     assert bench(data, cap, out, "--set", "train.batch=3") == 2
     assert "--force" in capsys.readouterr().err
 
-    # one run at a time, in this process, trains the same network as the worker processes did
-    alone = tmp_path / "alone"
-    assert main(["bench", "accuracy", "--data", str(data), "--out", str(alone), "--captures", cap, "--variants",
-                 "transcamp", "--steps", "2", "--jobs", "1", "--cache", str(out / "cache"), *TINY]) == 0
-    one = json.loads((alone / cap / "transcamp-seed0" / "bench.json").read_text())
-    two = json.loads((out / cap / "transcamp-seed0" / "bench.json").read_text())
-    assert one["translation_errors"] == two["translation_errors"] and one["names"] == two["names"]
-    assert json.loads((alone / "results.json").read_text())["jobs"] == 1
+    # two runs at once, in worker processes, train the same networks as this process did
+    two = tmp_path / "two"
+    capsys.readouterr()
+    assert main(["bench", "accuracy", "--data", str(data), "--out", str(two), "--captures", cap, "--variants",
+                 "transcamp,posenet", "--steps", "2", "--jobs", "2", "--cache", str(out / "cache"), *TINY]) == 0
+    assert "2 runs, 2 at a time" in capsys.readouterr().out
+    assert json.loads((two / "results.json").read_text())["jobs"] == 2
+    for variant in ("transcamp", "posenet"):
+        here, there = (json.loads((o / cap / f"{variant}-seed0" / "bench.json").read_text()) for o in (out, two))
+        assert here["translation_errors"] == there["translation_errors"] and here["names"] == there["names"]
 
 
 def test_bad_arguments_are_clear_errors(capsys):

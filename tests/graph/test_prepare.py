@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,10 +14,12 @@ import torch
 
 from transcamp.errors import TransCampError
 from transcamp.graph import prepare as prep
+from transcamp.graph import workers
 from transcamp.graph.cache import GraphCache, GraphSettings, select_pairs, two_view_errors
 from transcamp.graph.features import extract_file
 from transcamp.graph.prepare import prepare_frames
 from transcamp.graph.viewgraph import graph_from_keypoints
+from transcamp.io import write_atomic_npz
 
 SETTINGS = GraphSettings(long_side=320, max_keypoints=384, two_view=True, corr_per_edge=8)
 
@@ -83,6 +86,37 @@ def test_statistics_are_reused_until_something_is_computed(frames, tmp_path, mon
     next(iter(again.match_dir.glob("*.npz"))).unlink()      # a pair computed again: summarised again
     redone = prepare_frames(frames[:5], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)
     assert len(calls) == 2 and redone.summary["last_run"]["pairs_computed"] == 1
+
+
+def test_match_files_and_windows_are_read_once_and_shared_read_only(frames, tmp_path, monkeypatch):
+    """A match file is read once per process until it changes; a window is assembled once per cache
+    until a pair is computed; what both hand out cannot be written."""
+    cache = prepare_frames(frames[:3], tmp_path, SETTINGS, pairs="temporal", k=1, progress=False)
+    a, b, c = (f.name for f in frames[:3])
+    path = cache.pair_path(a, b)
+    first = workers.read_match_file(path)
+    assert workers.read_match_file(path) is first and GraphCache(tmp_path).match(a, b) is first[0]
+    with pytest.raises(ValueError, match="read-only"):
+        first[0].xy_i[0, 0] = 0
+    with np.load(path) as z:
+        arrays = dict(z)
+    write_atomic_npz(path, **{**arrays, "score": np.float64(0.25)})
+    def touch(p):
+        os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
+
+    touch(path)
+    assert workers.read_match_file(path)[0].score == 0.25          # (the file changed: read again)
+    monkeypatch.setattr(workers, "MATCH_MEMO_BYTES", 1)
+    touch(cache.pair_path(b, c))
+    assert workers.read_match_file(cache.pair_path(b, c)) is not None
+    assert len(workers._MATCH_MEMO) == 0 and workers._MATCH_MEMO_SIZE[0] == 0
+
+    window = cache.graph([a, b, c])
+    assert cache.graph([a, b, c]) is window and window.scores[0, 2] == 0
+    with pytest.raises(ValueError, match="read-only"):
+        window.scores[0, 1] = 1
+    cache.prepare(frames[:3], [(a, c)], progress=False)
+    assert cache.graph([a, b, c]) is not window and cache.graph([a, b, c]).num_inliers[0, 2] > 0
 
 
 def test_pairs_not_computed_are_non_edges_and_order_is_respected(prepared, frames):
@@ -182,6 +216,14 @@ def test_select_pairs_caps_and_modes():
     assert ("a/0", "b/1") in r
     tr = select_pairs(fs, "temporal", k=1, r=1, descriptors=desc)
     assert set(select_pairs(fs, "temporal", k=1)) < set(tr) and ("a/0", "b/1") in tr
+    strided = select_pairs(fs, "temporal", k=4, stride=2)   # windows of 3 taking every 2nd frame
+    assert set(strided) == {(f"{q}/{i}", f"{q}/{j}") for q in "ab" for i in range(6) for j in (i + 2, i + 4) if j < 6}
+    assert set(strided) < set(select_pairs(fs, "temporal", k=4))
+    assert prep.pair_stride({"window": 3, "skip": 2}) == 2
+    assert prep.pair_stride({"window": 3, "skip": 2, "neighbours": 4}) == 1
+    assert prep.pair_stride({"window": 3, "skip": 2, "unordered": True}) == 1
+    with pytest.raises(TransCampError, match="stride"):
+        select_pairs(fs, "temporal", stride=0)
     with pytest.raises(TransCampError):
         select_pairs(fs, "nearest")
     with pytest.raises(TransCampError):

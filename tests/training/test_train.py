@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from transcamp.data import load_parts
 from transcamp.errors import TransCampError
 from transcamp.model.build import build_network, model_config
 from transcamp.training.loop import train
-from transcamp.training.optim import geometric_lr_factor
+from transcamp.training.optim import build_optimizer, geometric_lr_factor, param_groups
 from transcamp.training.state import seed_everything
 
 
@@ -254,3 +255,24 @@ def test_training_reduces_heldout_error(scene, tmp_path):
     print(f"untrained {np.median(te0):.3f} / {np.median(re0):.1f} deg -> trained {te1:.3f} / {re1:.1f} deg")
     assert re1 < 0.5 * np.median(re0)
     assert te1 < np.median(te0)
+
+
+@pytest.mark.parametrize("name", ["adamw", "adam"])
+def test_adam_is_fused_where_torch_has_it_and_steps_as_the_per_tensor_loop(name):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.ReLU(), torch.nn.LayerNorm(8), torch.nn.Linear(8, 3))
+    ref, start = copy.deepcopy(net), copy.deepcopy(net)
+    opt = build_optimizer(param_groups(net), {"name": name, "lr_start": 1e-2, "weight_decay": 1e-2})
+    cls = torch.optim.AdamW if name == "adamw" else torch.optim.Adam
+    loop = cls(ref.parameters(), lr=1e-2, weight_decay=1e-2, foreach=False)
+    major, minor = (int(v) for v in torch.__version__.split(".")[:2])
+    assert bool(opt.defaults.get("fused")) == ((major, minor) >= (2, 4))
+    for _ in range(30):
+        x = torch.randn(16, 6)
+        for model, o in ((net, opt), (ref, loop)):
+            o.zero_grad()
+            model(x).pow(2).mean().backward()
+            o.step()
+    for p, q in zip(net.parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, atol=1e-5, rtol=1e-4)
+    assert not torch.allclose(net[0].weight, start[0].weight, atol=1e-3)   # (it did move)

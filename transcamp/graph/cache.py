@@ -105,20 +105,24 @@ def prefetch_features(cache_dir: str | Path, settings: GraphSettings, frames: Se
 
 
 def select_pairs(
-    frames: Sequence, pairs: str = "temporal", k: int = 7, r: int = 0, descriptors: np.ndarray | None = None
+    frames: Sequence, pairs: str = "temporal", k: int = 7, r: int = 0, descriptors: np.ndarray | None = None,
+    stride: int = 1,
 ) -> list[tuple[str, str]]:
     """Pairs to match, each once in canonical order, sorted by position in ``frames``.
 
     ``temporal``: frames at most ``k`` apart in their sequence (ordered by index; every frame of
     an unnamed sequence counts as one sequence) — at most ``k`` new pairs per frame, so a window
-    of ``k + 1`` consecutive frames is complete; plus each frame's ``r`` most similar frames by
-    global descriptor. ``retrieval``: each frame's ``k`` most similar frames only (unordered sets).
-    ``all``: every pair, ``M (M - 1) / 2`` (small sets only).
+    of ``k + 1`` consecutive frames is complete — and, with ``stride`` s, only those a multiple of
+    s apart (``k / s`` per frame: the pairs of windows taking every s-th frame); plus each
+    frame's ``r`` most similar frames by global descriptor. ``retrieval``: each frame's ``k`` most
+    similar frames only (unordered sets). ``all``: every pair, ``M (M - 1) / 2`` (small sets only).
     """
     if pairs not in PAIR_MODES:
         raise TransCampError(f"--pairs: unknown mode {pairs!r} (choose from {', '.join(PAIR_MODES)})")
     if k < 0 or r < 0:
         raise TransCampError(f"--neighbours and --retrieval must be >= 0, got {k} and {r}")
+    if stride < 1:
+        raise TransCampError(f"select_pairs: stride must be >= 1, got {stride}")
     names = [f.name for f in frames]
     pos = {n: i for i, n in enumerate(names)}
     if len(pos) != len(names):
@@ -133,7 +137,7 @@ def select_pairs(
         for seq in seqs.values():
             seq = sorted(seq, key=lambda f: (f.index, f.name))
             for i, f in enumerate(seq):
-                for g in seq[i + 1 : i + 1 + k]:
+                for g in seq[i + stride : i + 1 + k : stride]:
                     out.add(canonical(f.name, g.name))
     nr = k if pairs == "retrieval" else (r if pairs == "temporal" else 0)
     if nr > 0 and len(names) > 1:

@@ -30,10 +30,18 @@ def graph_settings(graph_cfg: dict) -> GraphSettings:
 
 
 def neighbour_count(graph_cfg: dict) -> int:
-    """Temporal pairs matched per frame: ``graph.neighbours`` or enough for a whole window."""
+    """How far apart temporal pairs may be: ``graph.neighbours`` or a whole window's span."""
     if graph_cfg.get("neighbours") is not None:
         return int(graph_cfg["neighbours"])
     return (int(graph_cfg["window"]) - 1) * int(graph_cfg["skip"])
+
+
+def pair_stride(graph_cfg: dict) -> int:
+    """Temporal pairs are a multiple of this apart: ``graph.skip`` when the windows decide the pairs
+    (ordered windows take every skip-th frame, so they never read the others), else 1."""
+    if graph_cfg.get("neighbours") is not None or graph_cfg.get("unordered"):
+        return 1
+    return int(graph_cfg["skip"])
 
 
 def graph_cache_dir(frames: Sequence, cache_root: str | Path) -> Path:
@@ -46,13 +54,14 @@ def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dic
                         keep: bool = False) -> GraphCache:
     """Features and matches of ``frames`` (one split) in the dataset's graph cache -> :class:`GraphCache`.
 
-    Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` unless ``pairs`` names
-    exactly the pairs to match (``localize``: only those its windows use). ``summary=False``
+    Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` (temporal pairs a multiple
+    of ``graph.skip`` apart: :func:`pair_stride`) unless ``pairs`` names exactly the pairs to match
+    (``localize``, ``Run.predict``: only those their windows use). ``summary=False``
     skips the statistics (they read every feature and match file back: ~1 s per 100 frames).
     ``keep``: the returned cache holds the matches it computed in memory (``GraphCache(keep_computed=)``).
     """
     return prepare_frames(frames, graph_cache_dir(frames, cache_root), graph_settings(graph_cfg),
-                          pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg),
+                          pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg), stride=pair_stride(graph_cfg),
                           r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs,
                           workers=graph_cfg.get("workers"), summary=summary, keep=keep)
 
@@ -70,6 +79,7 @@ def prepare_frames(
     workers: int | None = None,
     summary: bool = True,
     keep: bool = False,
+    stride: int = 1,
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
@@ -78,7 +88,8 @@ def prepare_frames(
     ``current.json`` in ``cache_dir``. The returned cache has
     ``pairs`` (selected) and ``summary`` (statistics) attributes. ``selected`` replaces the
     pair selection with an explicit list of frame-name pairs. ``workers``: processes for features
-    and matching (see :meth:`GraphCache.prepare`); ``keep``: see :class:`GraphCache` (``keep_computed``).
+    and matching (see :meth:`GraphCache.prepare`); ``keep``: see :class:`GraphCache` (``keep_computed``);
+    ``stride``: see :func:`select_pairs`.
     """
     frames = list(frames)
     if not frames:
@@ -89,13 +100,13 @@ def prepare_frames(
     if selected is None:
         need_glob = pairs == "retrieval" or (pairs == "temporal" and r > 0)
         desc = cache.global_descriptors([f.name for f in frames]) if need_glob else None
-        selected = select_pairs(frames, pairs, k, r, desc)
+        selected = select_pairs(frames, pairs, k, r, desc, stride)
     selected = list(selected)
     feat_run = cache.last_run
     cache.prepare(frames, selected, progress=progress, callback=callback, workers=workers)
     cache.last_run["features_computed"] = feat_run["features_computed"]
     cache.last_run["features_reused"] = feat_run["features_reused"]
-    cache.last_run.update(pairs_mode=pairs, k=k, r=r)
+    cache.last_run.update(pairs_mode=pairs, k=k, r=r, stride=stride)
     cache.pairs = selected
     cache.summary = {}
     if summary:

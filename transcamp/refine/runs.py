@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from transcamp.graph.prepare import prepare_graph_cache
+from transcamp.predict import window_pairs
 from transcamp.refine.cameras import require_intrinsics
 from transcamp.refine.map import SceneMap, build_map
 from transcamp.refine.pipeline import RefineReport, refine_predictions, retrieved_poses
@@ -65,8 +66,9 @@ def refine_run_predictions(run, frames: Sequence, q: np.ndarray, t: np.ndarray,
     settings = run_settings(run, overrides)
     train_frames = run.training_frames(data_index) if train_frames is None else list(train_frames)
     smap = run_map(run, train_frames, settings, cache_dir, progress)
-    if query_cache is None:
-        query_cache = prepare_graph_cache(frames, run.cache_dir(cache_dir), run.config["graph"], progress)
+    if query_cache is None:  # (the window refinement reads the pairs of the windows)
+        query_cache = prepare_graph_cache(frames, run.cache_dir(cache_dir), run.config["graph"], progress,
+                                          pairs=None if windows is None else window_pairs(frames, windows))
     retrieved = None
     if settings.retrieval_fallback and len(frames):
         if query_embeddings is None:

@@ -6,7 +6,7 @@ parameter group at ``lr * backbone.lr_scale``.
 
 Adam and AdamW use the fused kernel (one pass over all parameters) where torch has it: on the CPU
 it updates the 84 tensors of the benchmark's network in 2.6 ms against 13 ms for the per-tensor
-loop (``scripts/optimizer_speed.py``).
+loop (``scripts/training_speed.py``).
 """
 
 from __future__ import annotations

@@ -114,16 +114,20 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     assert bench(data, cap, out, "--set", "train.batch=3") == 2
     assert "--force" in capsys.readouterr().err
 
-    # two runs at once, in worker processes, train the same networks as this process did
+    # two runs at once, in worker processes (the anchors' pairs matched before, in this one): posenet,
+    # which has no anchors, trains the same network as in this process
     two = tmp_path / "two"
     capsys.readouterr()
+    anchored = ["--set", "model.anchor=retrieval", "--set", "model.anchor_geometry=true", "--set",
+                "model.anchor_triangulate=2", "--set", "train.anchor_topk=2"]
     assert main(["bench", "accuracy", "--data", str(data), "--out", str(two), "--captures", cap, "--variants",
-                 "transcamp,posenet", "--steps", "2", "--jobs", "2", "--cache", str(out / "cache"), *TINY]) == 0
+                 "transcamp,posenet", "--steps", "2", "--jobs", "2", "--cache", str(out / "cache"), *TINY,
+                 *anchored]) == 0
     assert "2 runs, 2 at a time" in capsys.readouterr().out
     assert json.loads((two / "results.json").read_text())["jobs"] == 2
-    for variant in ("transcamp", "posenet"):
-        here, there = (json.loads((o / cap / f"{variant}-seed0" / "bench.json").read_text()) for o in (out, two))
-        assert here["translation_errors"] == there["translation_errors"] and here["names"] == there["names"]
+    here, there = (json.loads((o / cap / "posenet-seed0" / "bench.json").read_text()) for o in (out, two))
+    assert here["translation_errors"] == there["translation_errors"] and here["names"] == there["names"]
+    assert json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())["config"]["model"]["anchor_geometry"]
 
 
 def test_bad_arguments_are_clear_errors(capsys):

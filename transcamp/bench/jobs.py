@@ -39,33 +39,38 @@ def _init_worker(threads: int) -> None:
 
 
 def run_all(fn: Callable, calls: Sequence[tuple], jobs: int, threads: int,
-            started: Callable[[int], None], finished: Callable[[int, object], None]) -> list:
+            started: Callable[[int], None], finished: Callable[[int, object], None],
+            phases: Sequence[int] | None = None) -> list:
     """``[fn(*calls[0]), fn(*calls[1]), ...]``, ``jobs`` at a time.
 
-    ``started(i)`` is told when call i begins (with one job) or is queued (with several);
-    ``finished(i, result)`` as each ends, in the order they end. The first error stops the rest
-    and is raised here.
+    ``phases[i]`` (default all 0): a call starts only once every call of a lower phase has ended
+    (``bench accuracy``'s ``+refine`` runs score runs that others train). ``started(i)`` is told
+    when call i begins (with one job) or is queued (with several); ``finished(i, result)`` as each
+    ends, in the order they end. The first error stops the rest and is raised here.
     """
     results: list = [None] * len(calls)
+    phases = [0] * len(calls) if phases is None else list(phases)
+    groups = [[i for i in range(len(calls)) if phases[i] == p] for p in sorted(set(phases))]
     if jobs <= 1 or len(calls) <= 1:
-        for i, call in enumerate(calls):
+        for i in (i for group in groups for i in group):
             started(i)
-            results[i] = fn(*call)
+            results[i] = fn(*calls[i])
             finished(i, results[i])
         return results
     pool = ProcessPoolExecutor(min(jobs, len(calls)), mp_context=mp.get_context("spawn"),
                                initializer=_init_worker, initargs=(threads,))
     try:
-        futures = {}
-        for i, call in enumerate(calls):
-            started(i)
-            futures[pool.submit(fn, *call)] = i
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in sorted(done, key=futures.get):
-                results[futures[fut]] = fut.result()  # (raises a run's error)
-                finished(futures[fut], results[futures[fut]])
+        for group in groups:
+            futures = {}
+            for i in group:
+                started(i)
+                futures[pool.submit(fn, *calls[i])] = i
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.get):
+                    results[futures[fut]] = fut.result()  # (raises a run's error)
+                    finished(futures[fut], results[futures[fut]])
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         raise

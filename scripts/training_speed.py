@@ -25,7 +25,6 @@ import torch
 from transcamp.graph import workers
 from transcamp.graph.cache import GraphCache
 from transcamp.graph.prepare import graph_cache_dir
-from transcamp.graph.viewgraph import build_graph
 from transcamp.runs import load_run
 from transcamp.training.optim import build_optimizer, param_groups
 from transcamp.windows import train_windows
@@ -52,12 +51,10 @@ def optimizer_ms(model, cfg: dict, steps: int) -> dict:
 
 
 def graph_ms(cache: GraphCache, windows: list[list[str]]) -> dict:
-    def rebuild():
+    def rebuild():  # (the matches stay in the cache's memory: this is the assembly alone)
         for names in windows:
-            sizes = [cache.size(n) for n in names]
-            matches = {(i, j): m for i in range(len(names)) for j in range(i + 1, len(names))
-                       if (m := cache.match(names[i], names[j])) is not None}
-            build_graph(sizes, matches, cache.settings.corr_per_edge, names)
+            cache._graphs.clear()
+            cache.graph(names)
 
     def memo():
         for names in windows:

@@ -14,9 +14,9 @@ from transcamp import cli
 from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.evaluate import evaluate_run, graph_statistics, surviving_edges
-from transcamp.graph.cache import GraphCache
+from transcamp.graph.cache import GraphCache, window_pairs
 from transcamp.graph.prepare import graph_cache_dir, neighbour_count
-from transcamp.predict import inference_windows, window_pairs
+from transcamp.predict import inference_windows
 from transcamp.runs import load_run
 
 

@@ -39,12 +39,12 @@ from transcamp.cliargs import add_refine_arguments, refine_request
 from transcamp.data import embed
 from transcamp.datasets import Frame
 from transcamp.errors import TransCampError
-from transcamp.graph.cache import prefetch_features
+from transcamp.graph.cache import prefetch_features, window_pairs
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
 from transcamp.io import check_output_file
 from transcamp.posefile import write_poses
-from transcamp.predict import inference_windows, predict_frames, window_pairs
+from transcamp.predict import inference_windows, predict_frames
 from transcamp.refine import format_report
 from transcamp.refine.runs import check_refine, refine_run_predictions
 from transcamp.runs import load_run

@@ -22,7 +22,6 @@ from tqdm import tqdm
 from transcamp.anchors import NO_GEOMETRY
 from transcamp.batch import make_batch, pad_nodes, to_device
 from transcamp.errors import TransCampError
-from transcamp.graph.cache import canonical
 from transcamp.poses import quat_canonical, quat_normalize
 from transcamp.windows import neighbour_windows, test_windows
 
@@ -44,12 +43,6 @@ def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddi
         return windows, [[0] for _ in windows]
     windows = [list(map(int, w)) for w in test_windows(frames, window_size, skip)]
     return windows, [list(range(len(w))) for w in windows]
-
-
-def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
-    """The frame pairs inside the windows: the only pairs prediction reads, hence the only ones to match."""
-    pairs = {canonical(frames[a].name, frames[b].name) for w in windows for a in w for b in w if a != b}
-    return sorted(pairs)
 
 
 @torch.no_grad()

@@ -23,10 +23,11 @@ from transcamp.config import cache_root, data_sections, needs_graph, window_size
 from transcamp.data import embed, image_source
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
+from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
 from transcamp.model.build import model_from_checkpoint
-from transcamp.predict import inference_windows, predict_frames, window_pairs
+from transcamp.predict import inference_windows, predict_frames
 from transcamp.preprocess import PoseNormalizer
 
 CHECKPOINT_FORMAT = 2

@@ -30,10 +30,10 @@ from transcamp.bench.captures import load_spec, training_spread
 from transcamp.config import load_config
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
+from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.metrics import pose_errors
 from transcamp.poses import perturb_poses
-from transcamp.predict import window_pairs
 from transcamp.refine import RefineSettings, build_map, refine_predictions
 from transcamp.windows import test_windows
 

@@ -151,6 +151,13 @@ def select_pairs(
     return sorted(out, key=lambda p: (min(pos[p[0]], pos[p[1]]), max(pos[p[0]], pos[p[1]])))
 
 
+def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
+    """The frame pairs inside the windows: the only pairs prediction reads, hence the only ones to match
+    (``localize``, ``Run.predict``, refine's query cache)."""
+    pairs = {canonical(frames[a].name, frames[b].name) for w in windows for a in w for b in w if a != b}
+    return sorted(pairs)
+
+
 def _quantiles(x: Iterable[float]) -> dict:
     x = np.asarray(list(x), dtype=np.float64)
     if x.size == 0:

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
-from transcamp.predict import window_pairs
 from transcamp.refine.cameras import require_intrinsics
 from transcamp.refine.map import SceneMap, build_map
 from transcamp.refine.pipeline import RefineReport, refine_predictions, retrieved_poses

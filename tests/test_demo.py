@@ -47,6 +47,7 @@ def test_fast_demo_outputs_and_resume(tmp_path, capsys):
     assert again["actions"] == {"synth": "reused", "train_transcamp": "reused (step 12)",
                                 "train_posenet": "reused (step 12)", "train_retrieval": "reused (step 0)"}
     assert again["metrics"] == summary["metrics"]
+    assert "wait_second_process" not in again["seconds"]  # PoseNet trained already: no second process
     with pytest.raises(TransCampError, match="another scene"):
         run_demo(out, fast=False, device="cpu", progress=False)
 

@@ -213,7 +213,8 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
 
     configs = {v: demo_config(scene, out / "cache", v, mode, device) for v in (*VARIANTS, BASELINE)}
     pool = side = None
-    if device == "cpu" and usable_cores() >= 2:
+    posenet_done = checkpoint_step(out / "runs" / "posenet") >= int(configs["posenet"]["train"]["steps"])
+    if device == "cpu" and usable_cores() >= 2 and not posenet_done:  # (a rerun: nothing for it to train)
         with single_threaded_children():
             # Ctrl-C reaches the first process only, which then ends the pool
             pool = mp.get_context("spawn").Pool(1, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))

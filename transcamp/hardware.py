@@ -1,4 +1,8 @@
-"""The machine a command runs on: which torch device to use, and the report benchmarks write."""
+"""The machine a command runs on: which torch device to use, and the report benchmarks write.
+
+torch is imported where a function needs it, so that a process that only counts cores or forks
+workers (``bench.jobs``' spawned workers, before their run) does not pay its import (4-5 s here).
+"""
 
 from __future__ import annotations
 
@@ -7,16 +11,21 @@ import gc
 import os
 import platform
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
-import torch
 
 from transcamp.errors import TransCampError
+
+if TYPE_CHECKING:
+    import torch
 
 
 def resolve_device(requested: str = "auto", local_rank: int | None = None) -> torch.device:
     """``auto`` -> CUDA when available, else the CPU; ``cuda`` -> this process's GPU
     (``local_rank`` under torchrun); anything else as given. A GPU that is not there is an error."""
+    import torch
+
     requested = str(requested)
     if requested == "auto":
         requested = "cuda" if torch.cuda.is_available() else "cpu"
@@ -112,6 +121,8 @@ def cpu_model() -> str:
 
 def machine_report() -> dict:
     """CPU model, usable cores, threads, GPU, library versions and the load when the report is made."""
+    import torch
+
     usable = usable_cores()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {

@@ -69,7 +69,7 @@ def bench(data: Path, cap: str, out: Path, *extra: str) -> int:
     )
 
 
-def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
+def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys, monkeypatch):
     data, cap = capture
     out = tmp_path / "acc"
     assert bench(data, cap, out, "--jobs", "1") == 0
@@ -105,8 +105,12 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     stamp = {v: marker(v).stat().st_mtime_ns for v in VARIANTS}
     capsys.readouterr()
 
+    dispatched = []  # runs already done are read where the command runs: no worker starts for them
+    real_run_all = A.run_all
+    monkeypatch.setattr(A, "run_all", lambda fn, calls, *a, **k: dispatched.extend(calls) or real_run_all(fn, calls,
+                                                                                                      *a, **k))
     assert bench(data, cap, out) == 0
-    assert capsys.readouterr().out.count("reused:") == len(VARIANTS)
+    assert dispatched == [] and capsys.readouterr().out.count("reused:") == len(VARIANTS)
     for v, ns in stamp.items():
         assert marker(v).stat().st_mtime_ns == ns
     assert json.loads((out / "results.json").read_text())["captures"][cap]["variants"] == entry["variants"]
@@ -127,6 +131,7 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys):
     assert json.loads((two / "results.json").read_text())["jobs"] == 2
     here, there = (json.loads((o / cap / "posenet-seed0" / "bench.json").read_text()) for o in (out, two))
     assert here["translation_errors"] == there["translation_errors"] and here["names"] == there["names"]
+    assert there["torch_threads"] == 1  # the worker imported torch itself, on --threads' count
     assert json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())["config"]["model"]["anchor_geometry"]
 
 

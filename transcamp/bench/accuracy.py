@@ -134,6 +134,35 @@ def _check_same(stored: dict, cfg: dict, run_dir: Path) -> None:
         )
 
 
+def _stored(cfg: dict, run_dir: Path, refine: bool) -> dict | None:
+    """The run's stored record (for a ``+refine`` run whose record is missing: the trained run's,
+    with no recall yet), checked to hold the same config; None when the run is new."""
+    marker = run_dir / ("bench-refine.json" if refine else "bench.json")
+    stored = json.loads(marker.read_text()) if marker.is_file() else None
+    if stored is None and refine and (run_dir / "bench.json").is_file():
+        stored = {**json.loads((run_dir / "bench.json").read_text()), "summary": {"recall": {}}}  # trained already
+    if stored is not None:
+        _check_same(stored["config"], cfg, run_dir)
+    return stored
+
+
+def _reusable(stored: dict, cfg: dict, thresholds, test_skip: int | None, refine: bool) -> bool:
+    """Whether a stored record already scores the run as asked (test skip, refinement, recall levels)."""
+    same_refine = not refine or _plain_refine(stored["config"]) == _plain_refine(cfg)
+    return stored.get("test_skip") == test_skip and same_refine and all(
+        t.key in stored["summary"]["recall"] for t in thresholds)
+
+
+def reused_record(cfg: dict, run_dir: Path, thresholds, device: str, force: bool, progress: bool,
+                  test_skip: int | None = None, refine: bool = False) -> dict | None:
+    """:func:`bench_run`'s record when it would reuse the run as it is (same arguments), else None;
+    raises as it would when ``run_dir`` holds a run of another config."""
+    if force and not refine:
+        return None
+    stored = _stored(cfg, run_dir, refine)
+    return stored if stored is not None and _reusable(stored, cfg, thresholds, test_skip, refine) else None
+
+
 def bench_run(
     cfg: dict,
     run_dir: Path,
@@ -154,14 +183,9 @@ def bench_run(
     marker = run_dir / ("bench-refine.json" if refine else "bench.json")
     if force and run_dir.exists() and not refine:
         shutil.rmtree(run_dir)
-    stored = json.loads(marker.read_text()) if marker.is_file() else None
-    if stored is None and refine and (run_dir / "bench.json").is_file():
-        stored = {**json.loads((run_dir / "bench.json").read_text()), "summary": {"recall": {}}}  # trained already
+    stored = _stored(cfg, run_dir, refine)
     if stored is not None:
-        _check_same(stored["config"], cfg, run_dir)
-        same_refine = not refine or _plain_refine(stored["config"]) == _plain_refine(cfg)
-        if stored.get("test_skip") == test_skip and same_refine and all(
-                t.key in stored["summary"]["recall"] for t in thresholds):
+        if _reusable(stored, cfg, thresholds, test_skip, refine):
             return stored, True
         train_seconds, step, resume = stored["train_seconds"], stored["step"], stored["resumed"]
     else:
@@ -187,6 +211,7 @@ def bench_run(
         "train_seconds": train_seconds,
         "eval_seconds": eval_seconds,
         "test_skip": test_skip,
+        "torch_threads": torch.get_num_threads(),  # (in a --jobs worker: --threads, set by bench.jobs)
         "summary": {k: summary.get(k) for k in (*STATS, "num_frames", "units", "graph")},
         "refine": {k: v for k, v in summary["refine"].items() if k not in ("raw", "settings")} if refine else None,
         "names": names,
@@ -440,11 +465,30 @@ def finish_capture(plan: CapturePlan, records: dict[tuple[str, int], dict], out:
     return entry
 
 
+def _report_run(where: str, record: dict, reused: bool, units: str) -> None:
+    s = record["summary"]
+    print(
+        f"[bench accuracy]   {where}{'reused' if reused else 'done'}: median "
+        f"{s['median_translation_error']:.3f} {units}, {s['median_rotation_error_deg']:.2f} deg "
+        f"(train {record['train_seconds']:.0f} s, eval {record['eval_seconds']:.0f} s)",
+        flush=True,
+    )
+
+
 def run_plans(plans: dict[str, CapturePlan], jobs: int, threads: int) -> dict[str, dict]:
     """Train and score every planned run, ``jobs`` at a time (:mod:`transcamp.bench.jobs`); the
     ``+refine`` runs once the others have ended, since they score runs trained by those."""
-    order = [(capture, *run) for refine in (False, True) for capture, plan in plans.items()
-             for run in plan.runs if run[2][-1] is refine]
+    planned = [(capture, *run) for refine in (False, True) for capture, plan in plans.items()
+               for run in plan.runs if run[2][-1] is refine]
+    records: dict[str, dict] = {c: {} for c in plans}
+    order = []
+    for capture, variant, seed, call in planned:  # runs already done are read here, with no worker started
+        record = reused_record(*call)
+        if record is None:
+            order.append((capture, variant, seed, call))
+            continue
+        records[capture][(variant, seed)] = record
+        _report_run(f"{capture} {variant} seed {seed} ", record, True, plans[capture].units)
     jobs = max(1, min(jobs, len(order)))
     if jobs > 1:  # (several runs at once: no progress bars, one line as each ends)
         order = [(c, v, s, (*a[:5], False, *a[6:])) for c, v, s, a in order]
@@ -458,20 +502,12 @@ def run_plans(plans: dict[str, CapturePlan], jobs: int, threads: int) -> dict[st
 
     def finished(i: int, result) -> None:
         capture, variant, seed, call = order[i]
-        record, reused = result
         count[0] += 1
-        s = record["summary"]
         where = "" if jobs <= 1 else f"({count[0]}/{len(order)}) {capture} {variant} seed {seed} "
-        print(
-            f"[bench accuracy]   {where}{'reused' if reused else 'done'}: median "
-            f"{s['median_translation_error']:.3f} {plans[capture].units}, {s['median_rotation_error_deg']:.2f} deg "
-            f"(train {record['train_seconds']:.0f} s, eval {record['eval_seconds']:.0f} s)",
-            flush=True,
-        )
+        _report_run(where, *result, plans[capture].units)
 
     results = run_all(bench_run, [call for *_, call in order], jobs, threads, started, finished,
                       phases=[int(call[-1]) for *_, call in order])
-    records: dict[str, dict] = {c: {} for c in plans}
     for (capture, variant, seed, _), (record, _) in zip(order, results):
         records[capture][(variant, seed)] = record
     return records

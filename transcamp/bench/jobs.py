@@ -3,8 +3,9 @@
 The benchmark's networks are small, so one training keeps one core busy, and a second thread in
 the same process gains little (and loses much when the cores are shared: ``--threads``). Runs are
 independent, so ``bench accuracy --jobs N`` trains N of them at once in fresh (``spawn``)
-processes, which import torch themselves and never inherit its thread pools. Each worker matches
-on one core too (``$TRANSCAMP_WORKERS=1``), as the cores are already taken by the runs.
+processes, which import torch themselves and never inherit its thread pools (the thread count
+reaches them as ``$OMP_NUM_THREADS``, read when a run imports torch). Each worker matches on one
+core too (``$TRANSCAMP_WORKERS=1``), as the cores are already taken by the runs.
 
 Ctrl-C reaches every process of the terminal: a worker in training checkpoints at the end of its
 step and stops (``training.loop``), the rest are cancelled, and the same command resumes.
@@ -15,10 +16,9 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-import torch
 
 from transcamp.hardware import ENV_WORKERS, usable_cores
 
@@ -27,6 +27,8 @@ def resolve_jobs(jobs: int | None, threads: int, device: str) -> int:
     """``--jobs``: as given, else 1 on a GPU and one run per ``threads`` usable cores on the CPU."""
     if jobs is not None:
         return jobs
+    import torch
+
     if device.startswith("cuda") or (device == "auto" and torch.cuda.is_available()):
         return 1
     return max(1, usable_cores() // max(threads, 1))
@@ -35,7 +37,9 @@ def resolve_jobs(jobs: int | None, threads: int, device: str) -> int:
 def _init_worker(threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # training installs its own handler (checkpoint, then stop)
     os.environ[ENV_WORKERS] = "1"
-    torch.set_num_threads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # torch's intra-op threads, once the run imports it
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
 
 
 def run_all(fn: Callable, calls: Sequence[tuple], jobs: int, threads: int,

@@ -9,8 +9,10 @@ config: fox
 # triangulated anchors (docs/model.md, "Anchors"), chosen on this capture's validation split against
 # the plain network (BENCHMARKS.md, "Session 8"); every-k-th test frames sit next to training
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
+# dropout 0.1 in the MPNN, graph and temporal layers: chosen on the validation splits of fox, roof and bird against 0, 0.2
+# and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0]
+            train.anchor_exclude=0, model.dropout=0.1]
 recall:
   translation: 0.25
   rotation_deg: 5.0

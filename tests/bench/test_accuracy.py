@@ -135,6 +135,15 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys, monkeypa
     assert json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())["config"]["model"]["anchor_geometry"]
 
 
+def test_a_refine_record_is_not_reused_ahead_of_a_forced_retraining(tmp_path):
+    """Read before the runs start, a +refine record would outlive the retraining --force does."""
+    cfg = {"model": {"variant": "transcamp"}, "refine": {}}
+    record = {"config": cfg, "test_skip": None, "summary": {"recall": {}}}
+    (tmp_path / "bench-refine.json").write_text(json.dumps(record))
+    assert A.reused_record(cfg, tmp_path, (), "cpu", False, False, None, True) == record
+    assert A.reused_record(cfg, tmp_path, (), "cpu", True, False, None, True) is None
+
+
 def test_bad_arguments_are_clear_errors(capsys):
     assert main(["bench", "accuracy", "--jobs", "0"]) == 2
     assert "--jobs must be positive" in capsys.readouterr().err

@@ -156,8 +156,10 @@ def _reusable(stored: dict, cfg: dict, thresholds, test_skip: int | None, refine
 def reused_record(cfg: dict, run_dir: Path, thresholds, device: str, force: bool, progress: bool,
                   test_skip: int | None = None, refine: bool = False) -> dict | None:
     """:func:`bench_run`'s record when it would reuse the run as it is (same arguments), else None;
-    raises as it would when ``run_dir`` holds a run of another config."""
-    if force and not refine:
+    raises as it would when ``run_dir`` holds a run of another config. Nothing is reused under
+    ``force``: a ``+refine`` record is then decided by :func:`bench_run`, after the trained run it
+    scores has been retrained (which deletes that record) or left alone."""
+    if force:
         return None
     stored = _stored(cfg, run_dir, refine)
     return stored if stored is not None and _reusable(stored, cfg, thresholds, test_skip, refine) else None

@@ -242,3 +242,18 @@ def test_intersect_rays_is_the_least_squares_point_and_flags_ill_posed_rays():
     batched = P.intersect_rays(torch.as_tensor(np.stack([origins, origins]), dtype=torch.float32),
                              torch.as_tensor(np.stack([u, u]), dtype=torch.float32), torch.ones(2, 6))
     assert batched[0].shape == (2, 3) and batched[1].shape == (2,) and batched[2].tolist() == [True, True]
+
+
+def test_matrix_to_quat_numpy_and_torch_paths_agree():
+    """Numpy input is computed in numpy (matching's per-pair path), torch in torch: the same quaternions."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(200, 4))
+    q[:3] = [[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]  # half turns: w = 0 exactly
+    R = P.quat_to_matrix(torch.from_numpy(q)).numpy()
+    a = P.matrix_to_quat(R)
+    b = P.matrix_to_quat(torch.from_numpy(R)).numpy()
+    assert isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == (200, 4)
+    assert np.allclose(a, b, atol=1e-14)
+    assert (a[:, 0] >= 0).all()
+    single = P.matrix_to_quat(R[5])
+    assert single.shape == (4,) and np.allclose(single, b[5], atol=1e-14)

@@ -69,8 +69,8 @@ DEFAULTS: dict[str, Any] = {
         "long_side": 640,
         "ratio": 0.8,
         "min_inliers": 15,
-        "ransac": "magsac",
-        "threshold": 1.0,
+        "ransac": "lo-ransac",      # OpenCV USAC_DEFAULT; magsac / ransac (docs/viewgraph.md, "Estimator")
+        "threshold": 2.0,           # [px at the matching resolution]; lo-ransac at 1 px fits degenerate E on some pairs
         "use_intrinsics": True,
         "two_view": False,
         "corr_per_edge": 32,

@@ -7,8 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from transcamp.errors import TransCampError
 from transcamp.graph.features import extract_file
 from transcamp.graph.matching import invert_rel, match_pair, mutual_ratio_matches
+from transcamp.graph.settings import GraphSettings
 from transcamp.poses import quat_to_matrix
 
 LONG, NKP = 320, 512
@@ -118,10 +120,13 @@ def test_orb_and_ransac_paths(shared_data):
     assert m.is_edge and m.score > 0.1
 
 
+@pytest.mark.parametrize("ransac, threshold", [("lo-ransac", 2.0), ("lo-ransac", 1.0), ("magsac", 1.0),
+                                               ("ransac", 2.0)])
 @pytest.mark.parametrize("j", [1, 2, 3])
-def test_two_view_matches_kitti_ground_truth(kitti, j):
+def test_two_view_matches_kitti_ground_truth(kitti, j, ransac, threshold):
+    """Every estimator at a threshold it is used with (the default, and the fox spec's MAGSAC at 1 px)."""
     K, poses, kps = kitti
-    m = match_pair(kps[0], kps[j], K_i=K, K_j=K, two_view=True)
+    m = match_pair(kps[0], kps[j], K_i=K, K_j=K, two_view=True, ransac=ransac, threshold=threshold)
     assert m.rel_init is not None and m.rel_init.shape == (7,)
     Ri, Rj = poses[0][:, :3], poses[j][:, :3]
     R_gt = Ri.T @ Rj
@@ -155,6 +160,14 @@ def test_invert_rel_and_swapped(kitti):
     R_inv = quat_to_matrix(s.rel_init[:4].astype(np.float64))
     assert np.allclose(R @ R_inv, np.eye(3), atol=1e-5)
     assert np.allclose(R @ s.rel_init[4:] + m.rel_init[4:], 0, atol=1e-5)
+
+
+def test_an_unknown_estimator_is_refused_naming_the_setting(kitti):
+    _, _, kps = kitti
+    with pytest.raises(TransCampError, match="unknown method 'prosac'.*lo-ransac, magsac, ransac"):
+        match_pair(kps[0], kps[1], ransac="prosac")
+    with pytest.raises(TransCampError, match="--ransac: unknown method 'prosac'"):
+        GraphSettings(ransac="prosac")
 
 
 def test_no_intrinsics_no_rel_init(kitti):

@@ -42,7 +42,7 @@ def test_adjacency_symmetric_with_unit_diagonal(graph):
 
 
 def test_correspondences_sampled_normalised_and_swapped(graph, kitti):
-    _, kps = kitti
+    K, kps = kitti
     kc = 16
     assert graph.corr.shape == (5, 5, kc, 4) and graph.corr_mask.shape == (5, 5, kc)
     assert not graph.corr_mask[np.arange(5), np.arange(5)].any()
@@ -52,7 +52,7 @@ def test_correspondences_sampled_normalised_and_swapped(graph, kitti):
         k = graph.corr_mask[i, j].sum()
         assert k == min(kc, graph.num_inliers[i, j])
         assert np.array_equal(graph.corr[j, i, :k], graph.corr[i, j, :k][:, [2, 3, 0, 1]])
-    m = match_pair(kps[0], kps[1])
+    m = match_pair(kps[0], kps[1], K_i=K, K_j=K, two_view=True)  # verified as the graph verified it
     w, _h = kps[0].size
     px = (graph.corr[0, 1, :, 0] + 1) * w / 2 - 0.5
     assert np.allclose(px[graph.corr_mask[0, 1]], m.xy_i[sample_indices(len(m.idx), kc), 0], atol=1e-3)

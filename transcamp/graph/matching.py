@@ -4,8 +4,8 @@ Tentative matches are mutual nearest neighbours that pass Lowe's ratio test (L2 
 matrix product — 3-7x faster than ``cv2.BFMatcher`` (``scripts/matching_speed.py``), the same
 matches up to rounding at the ratio's edge — Hamming for ORB with ``cv2.BFMatcher``). They are
 verified by RANSAC on the essential matrix when both intrinsics are known (points normalised by
-``K^-1``, so the two cameras may differ), else on the fundamental matrix (``USAC_MAGSAC`` by
-default, ``RANSAC`` on request).
+``K^-1``, so the two cameras may differ), else on the fundamental matrix, with one of
+:data:`RANSAC_METHODS` (LO-RANSAC, ``USAC_DEFAULT``, at 2 px by default).
 
 Score: ``m_ij = min(1, inliers / n_ref)`` with ``n_ref = min(|kp_i|, |kp_j|)`` by default (or a fixed
 count): the fraction of the smaller image's keypoints that found a verified partner. It is monotone
@@ -87,6 +87,13 @@ def invert_rel(rel: np.ndarray) -> np.ndarray:
     if q[0] < 0:
         q = -q
     return np.concatenate([q, t]).astype(np.float32)
+
+
+RANSAC_METHODS = {"lo-ransac": cv2.USAC_DEFAULT, "magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+"""``graph.ransac``: OpenCV's robust estimators of the two-view geometry. ``lo-ransac`` (USAC_DEFAULT:
+RANSAC with local optimisation) at 2 px is the default: on pairs of the real captures' training
+frames it gave smaller median rotation errors than ``magsac`` (USAC_MAGSAC) at 1 px, in a third to
+a half of the time (``scripts/two_view_estimators.py``, docs/viewgraph.md, "Estimator")."""
 
 
 def empty_match(num_inliers: int = 0, num_matches: int = 0) -> PairMatch:
@@ -186,8 +193,8 @@ def match_pair(
     K_j: np.ndarray | None = None,
     min_inliers: int = 15,
     two_view: bool = False,
-    ransac: str = "magsac",
-    threshold: float = 1.0,
+    ransac: str = "lo-ransac",
+    threshold: float = 2.0,
     n_ref: int | None = None,
 ) -> PairMatch:
     """Match, verify and score two images.
@@ -195,8 +202,8 @@ def match_pair(
     ``K_i``, ``K_j`` are intrinsics of the original images (``Frame.K``); they are rescaled with the
     keypoints' ``scale``. ``threshold`` is the RANSAC threshold in feature-resolution pixels.
     """
-    if ransac not in ("magsac", "ransac"):
-        raise TransCampError(f"ransac: unknown method {ransac!r} (choose magsac or ransac)")
+    if ransac not in RANSAC_METHODS:
+        raise TransCampError(f"ransac: unknown method {ransac!r} (choose from {', '.join(RANSAC_METHODS)})")
     if kp_i.desc.dtype != kp_j.desc.dtype or kp_i.desc.shape[1:] != kp_j.desc.shape[1:]:
         raise TransCampError("match_pair: keypoints of the two images come from different feature methods")
     pairs = mutual_ratio_matches(kp_i.desc, kp_j.desc, ratio)
@@ -204,7 +211,7 @@ def match_pair(
     if len(pairs) < max(8, min_inliers):
         return empty_match(0, len(pairs))
     p_i, p_j = kp_i.xy[pairs[:, 0]], kp_j.xy[pairs[:, 1]]
-    method = cv2.USAC_MAGSAC if ransac == "magsac" else cv2.RANSAC
+    method = RANSAC_METHODS[ransac]
     use_e = K_i is not None and K_j is not None
     rel = None
     E = None

@@ -17,6 +17,7 @@ from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import PAIR_MODES, GraphCache, GraphSettings, select_pairs
 from transcamp.graph.features import METHODS
+from transcamp.graph.matching import RANSAC_METHODS
 from transcamp.io import dataset_cache_dir, write_atomic_json
 from transcamp.refine.map import build_map, format_map_stats
 from transcamp.refine.settings import RefineSettings
@@ -175,7 +176,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="extra retrieval neighbours per frame with --pairs temporal")
     parser.add_argument("--ratio", type=float, default=None, help="Lowe ratio test")
     parser.add_argument("--min-inliers", type=int, default=None, help="fewer verified inliers: not an edge")
-    parser.add_argument("--ransac", default=None, choices=("magsac", "ransac"))
+    parser.add_argument("--ransac", default=None, choices=tuple(RANSAC_METHODS),
+                        help="robust estimator of the two-view geometry (default lo-ransac)")
     parser.add_argument("--threshold", type=float, default=None, help="RANSAC threshold in pixels")
     parser.add_argument("--corr-per-edge", type=int, default=None, help="correspondences kept per edge in the graph")
     parser.add_argument("--n-ref", type=int, default=None, help="normalising count of m_ij (default: max_keypoints)")

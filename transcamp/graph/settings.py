@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS
+from transcamp.graph.matching import RANSAC_METHODS
 
 CACHE_VERSION = 1  # in every hash: raise it when a file's content changes meaning
 FEATURE_KEYS = ("features", "max_keypoints", "long_side")  # the settings that change a feature file
@@ -37,6 +38,8 @@ class GraphSettings:
             raise TransCampError(
                 f"--features: unknown method {self.features!r} (choose from {', '.join(METHODS)})"
             )
+        if self.ransac not in RANSAC_METHODS:
+            raise TransCampError(f"--ransac: unknown method {self.ransac!r} (choose from {', '.join(RANSAC_METHODS)})")
         if self.max_keypoints < 1:
             raise TransCampError(f"--max-keypoints must be positive, got {self.max_keypoints}")
         if not 0 < self.ratio <= 1:

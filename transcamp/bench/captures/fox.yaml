@@ -11,8 +11,10 @@ config: fox
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
 # dropout 0.1 in the MPNN, graph and temporal layers: chosen on the validation splits of fox, roof and bird against 0, 0.2
 # and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
+# two-view geometry by USAC_MAGSAC at 1 px, not the default LO-RANSAC at 2 px: chosen on the validation split
+# against LO-RANSAC at 1 and 2 px (BENCHMARKS.md, "Session 12")
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0, model.dropout=0.1]
+            train.anchor_exclude=0, model.dropout=0.1, graph.ransac=magsac, graph.threshold=1.0]
 recall:
   translation: 0.25
   rotation_deg: 5.0

@@ -12,8 +12,10 @@ config: fox
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
 # dropout 0.1 in the MPNN, graph and temporal layers: chosen on the validation splits of fox, roof and bird against 0, 0.2
 # and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
+# two-view geometry by the default LO-RANSAC at 1 px, not 2: chosen on the validation split against 2 px and
+# USAC_MAGSAC at 1 px (BENCHMARKS.md, "Session 12")
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0, model.dropout=0.1]
+            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0]
 recall:
   translation: 0.25
   rotation_deg: 5.0

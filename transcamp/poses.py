@@ -45,24 +45,35 @@ def _numpy_compatible(fn):
 # --------------------------------------------------------------------------- quaternions
 
 
-@_numpy_compatible
-def quat_normalize(q: torch.Tensor) -> torch.Tensor:
-    """Unit quaternion of the same direction (raises nothing; zero stays near zero)."""
+def _array_module(x):
+    """``(numpy, x as float64)`` for a numpy array, else ``(torch, x)``: the few small functions that
+    matching calls once per image pair compute numpy in numpy, where torch's per-operation overhead
+    cost more than the arithmetic (:func:`_numpy_compatible` converts everything else)."""
+    if isinstance(x, np.ndarray):
+        return np, np.asarray(x, dtype=np.float64)
+    return torch, x
+
+
+def quat_normalize(q):
+    """Unit quaternion of the same direction (raises nothing; zero stays near zero); torch or numpy."""
+    xp, q = _array_module(q)
+    if xp is np:
+        return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
     return q / q.norm(dim=-1, keepdim=True).clamp_min(_EPS)
 
 
-@_numpy_compatible
-def quat_canonical(q: torch.Tensor) -> torch.Tensor:
-    """Hemisphere canonicalisation: flip sign so that ``w >= 0``.
+def quat_canonical(q):
+    """Hemisphere canonicalisation: flip sign so that ``w >= 0``; torch or numpy.
 
     For ``w == 0`` exactly, the first non-zero of ``(x, y, z)`` is made positive, so that
     ``q`` and ``-q`` always map to the same quaternion.
     """
-    sign = torch.sign(q[..., 0])
+    xp, q = _array_module(q)
+    sign = xp.sign(q[..., 0])
     for k in (1, 2, 3):
-        sign = torch.where(sign == 0, torch.sign(q[..., k]), sign)
-    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
-    return q * sign.unsqueeze(-1)
+        sign = xp.where(sign == 0, xp.sign(q[..., k]), sign)
+    sign = xp.where(sign == 0, xp.ones_like(sign), sign)
+    return q * sign[..., None]
 
 
 def quat_multiply_tensor(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -106,16 +117,15 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_to_quat(R):
-    """Unit quaternion (w >= 0) of a rotation matrix, by Shepperd's method (torch or numpy).
+    """Unit quaternion (w >= 0) of a rotation matrix, by Shepperd's method; torch or numpy.
 
     Of the four algebraically equivalent formulas the one with the largest pivot is used, which
-    keeps the result accurate near 180 degrees where ``w`` vanishes. A numpy array is computed in
-    numpy (float64): matching converts one matrix per image pair, where torch's per-operation
-    overhead cost 1.8 ms a call.
+    keeps the result accurate near 180 degrees where ``w`` vanishes. Numpy is computed in numpy
+    (float64): matching converts one matrix per image pair, where going through torch cost 1.8 ms
+    a call.
     """
-    numpy = isinstance(R, np.ndarray)
-    m = np.asarray(R, dtype=np.float64) if numpy else R
-    stack = np.stack if numpy else torch.stack
+    xp, m = _array_module(R)
+    stack = xp.stack
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     trace = m00 + m11 + m22
     # candidates, each proportional to q with the largest component of that row squared
@@ -134,11 +144,10 @@ def matrix_to_quat(R):
     )
     pivots = stack((1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22), -1)
     best = pivots.argmax(-1)[..., None, None]
-    if numpy:
+    if xp is np:
         q = np.take_along_axis(cand, np.broadcast_to(best, best.shape[:-1] + (4,)), -2)[..., 0, :]
-        q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
-        return quat_canonical(q) if (q[..., 0] == 0).any() else q * np.where(q[..., :1] < 0, -1.0, 1.0)
-    q = torch.gather(cand, -2, best.expand(best.shape[:-2] + (1, 4))).squeeze(-2)
+    else:
+        q = torch.gather(cand, -2, best.expand(best.shape[:-2] + (1, 4))).squeeze(-2)
     return quat_canonical(quat_normalize(q))
 
 

@@ -1,13 +1,14 @@
 """Two-view estimators against the ground truth of real captures (docs/viewgraph.md, "Estimator").
 
 On pairs of a capture's **training** frames (1, 3 and 7 frames apart in file order, the first
-120 training frames), SIFT is matched as the view graph matches it (the capture's packaged
-config: keypoints, resolution, ratio test), then each OpenCV estimator of ``graph.ransac``
-fits the essential matrix at each threshold of ``--thresholds`` (pixels at the matching
-resolution), and :func:`transcamp.graph.matching.pose_from_essential` decomposes it.
-Printed per estimator: ms per pair (fit and decomposition, one thread), the median / 90th
-percentile / mean angle between estimated and true relative rotation, the median angle of the
-translation direction, and the pairs with fewer than ``min_inliers`` inliers (not an edge)::
+120 training frames), :func:`transcamp.graph.matching.match_pair` matches and verifies the
+capture's cached SIFT as the view graph does (the capture's packaged config: keypoints,
+resolution, ratio test, two-view pose), once with each estimator of ``graph.ransac`` at each
+threshold of ``--thresholds`` (pixels at the matching resolution). Printed per estimator: ms per
+pair (the whole ``match_pair``, one thread; its mutual nearest neighbours, timed alone too, cost
+the same for every estimator), the median / 90th percentile / mean angle between estimated and true relative
+rotation, the median angle of the translation direction, and the pairs with fewer than
+``min_inliers`` inliers (not an edge)::
 
     python scripts/two_view_estimators.py fox roof bird kitti_seq1 [--thresholds 1,2] [--data DIR] [--cache DIR]
 """
@@ -24,8 +25,8 @@ import numpy as np
 from transcamp.bench.captures import load_spec
 from transcamp.config import load_config
 from transcamp.datasets import load_dataset
-from transcamp.graph.matching import RANSAC_METHODS, _to_normalized, mutual_ratio_matches, pose_from_essential
-from transcamp.graph.prepare import prepare_graph_cache
+from transcamp.graph.matching import RANSAC_METHODS, match_pair, mutual_ratio_matches
+from transcamp.graph.prepare import graph_settings, prepare_graph_cache
 from transcamp.graph.workers import _blas_threads
 from transcamp.poses import quat_to_matrix
 
@@ -36,50 +37,46 @@ def _angle(cos: float) -> float:
 
 def capture_errors(name: str, data: Path, cache: Path, thresholds=(1.0, 2.0), steps=(1, 3, 7),
                    limit: int = 120) -> dict:
+    """Per ``(estimator, threshold)``: ms of each pair's ``match_pair`` and its rotation and direction
+    errors against the ground truth (NaN where the pair is not an edge); and the mean ms of the
+    mutual nearest neighbours alone, the part of ``match_pair`` every estimator shares."""
     spec = load_spec(name)
     cfg = load_config(spec.config, [*spec.data_sets(data), *spec.overrides])
     d = cfg["data"]
     ds = load_dataset(d["format"], d["root"], d["scene"], split_every=d["split_every"])
     frames = sorted([f for f in ds.frames if f.split == "train"], key=lambda f: (f.sequence, f.index, f.name))[:limit]
-    graph_cfg = cfg["graph"]
-    gcache = prepare_graph_cache(frames, cache, graph_cfg, progress=False, pairs=[], summary=False)
+    gcache = prepare_graph_cache(frames, cache, cfg["graph"], progress=False, pairs=[], summary=False)
     kps = {f.name: gcache.keypoints(f.name) for f in frames}
+    kwargs = {**graph_settings(cfg["graph"]).match_kwargs(), "two_view": True}
     out = {(m, thr): {"ms": [], "rot": [], "dir": []} for m in RANSAC_METHODS for thr in thresholds}
+    nn_ms: list[float] = []
     for i, a in enumerate(frames):
         for k in steps:
             if i + k >= len(frames):
                 continue
             b = frames[i + k]
             ka, kb = kps[a.name], kps[b.name]
-            m = mutual_ratio_matches(ka.desc, kb.desc, graph_cfg["ratio"])
-            if len(m) < graph_cfg["min_inliers"]:
-                continue
-            Ki, Kj = ka.scaled_intrinsics(a.K), kb.scaled_intrinsics(b.K)
-            n_i, n_j = _to_normalized(ka.xy[m[:, 0]], Ki), _to_normalized(kb.xy[m[:, 1]], Kj)
-            focal = float(np.mean([Ki[0, 0], Ki[1, 1], Kj[0, 0], Kj[1, 1]]))
+            t0 = time.perf_counter()
+            tentative = len(mutual_ratio_matches(ka.desc, kb.desc, kwargs["ratio"]))
+            nn_ms.append(1e3 * (time.perf_counter() - t0))
+            if tentative < kwargs["min_inliers"]:
+                continue  # too few tentative matches: not an edge for any estimator
             Ra, Rb = (np.asarray(quat_to_matrix(np.asarray(f.q, np.float64))) for f in (a, b))
             R_gt = Ra.T @ Rb
             t_gt = Ra.T @ (np.asarray(b.t) - np.asarray(a.t))
-            t_gt = t_gt / max(np.linalg.norm(t_gt), 1e-12)
             for (method, thr), rec in out.items():
                 t0 = time.perf_counter()
-                try:
-                    E, mask = cv2.findEssentialMat(n_i, n_j, np.eye(3), method=RANSAC_METHODS[method], prob=0.999,
-                                                   threshold=thr / focal, maxIters=10000)
-                except cv2.error:
-                    E, mask = None, None
-                if E is None or mask is None or int(mask.sum()) < graph_cfg["min_inliers"]:
-                    rec["ms"].append(1e3 * (time.perf_counter() - t0))
+                m = match_pair(ka, kb, K_i=a.K, K_j=b.K, **{**kwargs, "ransac": method, "threshold": thr})
+                rec["ms"].append(1e3 * (time.perf_counter() - t0))
+                if m.rel_init is None:
                     rec["rot"].append(np.nan)
                     rec["dir"].append(np.nan)
                     continue
-                inl = mask.ravel().astype(bool)
-                R, t = pose_from_essential(E[:3], n_i[inl], n_j[inl])
-                rec["ms"].append(1e3 * (time.perf_counter() - t0))
-                R_ij, t_ij = R.T, -R.T @ t
+                R_ij = np.asarray(quat_to_matrix(m.rel_init[:4].astype(np.float64)))
+                t_ij = m.rel_init[4:].astype(np.float64)
                 rec["rot"].append(_angle((np.trace(R_ij.T @ R_gt) - 1) / 2))
-                rec["dir"].append(_angle(float(t_ij @ t_gt / max(np.linalg.norm(t_ij), 1e-12))))
-    return out
+                rec["dir"].append(_angle(float(t_ij @ t_gt / max(np.linalg.norm(t_ij) * np.linalg.norm(t_gt), 1e-12))))
+    return out, float(np.mean(nn_ms))
 
 
 def main(argv=None) -> None:
@@ -92,8 +89,9 @@ def main(argv=None) -> None:
     cv2.setNumThreads(1)
     _blas_threads(1)
     for name in args.captures:
-        res = capture_errors(name, args.data, args.cache, [float(v) for v in args.thresholds.split(",")])
-        print(f"{name}: {len(next(iter(res.values()))['ms'])} pairs of training frames")
+        res, nn_ms = capture_errors(name, args.data, args.cache, [float(v) for v in args.thresholds.split(",")])
+        print(f"{name}: {len(next(iter(res.values()))['ms'])} pairs of training frames; mutual nearest "
+              f"neighbours alone {nn_ms:.2f} ms a pair")
         print("  estimator @ px   ms/pair  rotation median / p90 / mean [deg]  > 5 deg  "
               "direction median [deg]  no edge")
         for (method, thr), rec in res.items():

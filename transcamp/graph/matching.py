@@ -92,8 +92,8 @@ def invert_rel(rel: np.ndarray) -> np.ndarray:
 RANSAC_METHODS = {"lo-ransac": cv2.USAC_DEFAULT, "magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
 """``graph.ransac``: OpenCV's robust estimators of the two-view geometry. ``lo-ransac`` (USAC_DEFAULT:
 RANSAC with local optimisation) at 2 px is the default: on pairs of the real captures' training
-frames it gave smaller median rotation errors than ``magsac`` (USAC_MAGSAC) at 1 px, in a third to
-a half of the time (``scripts/two_view_estimators.py``, docs/viewgraph.md, "Estimator")."""
+frames it gave smaller median rotation errors than ``magsac`` (USAC_MAGSAC) at 1 px, in about a
+third of the time (``scripts/two_view_estimators.py``, docs/viewgraph.md, "Estimator")."""
 
 
 def empty_match(num_inliers: int = 0, num_matches: int = 0) -> PairMatch:

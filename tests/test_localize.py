@@ -13,8 +13,11 @@ from helpers import assert_localize_matches_eval, tiny_run
 
 from transcamp import cli
 from transcamp.errors import TransCampError
-from transcamp.localize import decode_video, list_images, localize, read_no_edges
+from transcamp.graph.features import feature_arrays
+from transcamp.graph.prepare import graph_settings
+from transcamp.localize import decode_video, early_features, list_images, localize, read_no_edges
 from transcamp.posefile import read_poses
+from transcamp.runs import load_run
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +63,36 @@ def test_folder_unordered_and_sequential(run_dir, query_folder, synth_scene, tmp
     assert read_poses(seq).names == names and "zz-blank.png" in read_no_edges(seq)
 
 
+def test_early_features_are_the_pool_s_and_give_the_same_poses(run_dir, query_folder, synth_scene, tmp_path):
+    """The features the command starts before torch loads: the arrays the cache computes itself
+    (by frame name), and localize with them writes the poses it writes without; none for a run
+    folder that is not one or an input that is not a folder."""
+    thread = early_features(run_dir, query_folder)
+    done = thread.collect()
+    settings = graph_settings(load_run(run_dir).config["graph"])
+    assert thread.settings.matches(settings) and set(done) <= {p.name for p in query_folder.iterdir()} and done
+    name = sorted(done)[0]
+    ref = feature_arrays(settings, query_folder / name, name)
+    assert all(np.array_equal(done[name][k], ref[k]) for k in ref if k != "seconds")
+    K = synth_scene / "intrinsics.txt"
+    plain = localize(run_dir, query_folder, tmp_path / "a.txt", sequential=True, window=3, device="cpu",
+                     intrinsics=K, progress=False)
+    early = localize(run_dir, query_folder, tmp_path / "b.txt", sequential=True, window=3, device="cpu",
+                     intrinsics=K, progress=False, early=early_features(run_dir, query_folder))
+    assert np.array_equal(plain.q, early.q) and np.array_equal(plain.t, early.t)
+    assert early_features(tmp_path, query_folder) is None and early_features(run_dir, tmp_path / "a.txt") is None
+
+
+def test_localize_module_does_not_import_torch():
+    """`transcamp localize` describes the images while torch loads: its module must not import it."""
+    import subprocess
+    import sys
+
+    code = "import sys, transcamp.localize; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() \
+        == "False"
+
+
 def test_sequential_with_intrinsics_matches_eval(run_dir, synth_scene, tmp_path):
     """Same windows, graphs and features as `transcamp eval` on the test split -> same poses."""
     assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
@@ -77,20 +110,28 @@ def test_anchor_geometry_run_localizes_as_it_evaluates(tmp_path_factory, synth_s
     assert_localize_matches_eval(run_dir, synth_scene, tmp_path)
 
 
-def test_anchor_start_script_scores_the_network_and_its_start(tmp_path_factory, synth_scene, capsys):
-    """``scripts/anchor_start.py``: the run as trained, then with its correction switched off."""
+def test_choose_correction_script_scores_each_setting_and_picks_one(tmp_path_factory, synth_scene, capsys):
+    """``scripts/choose_correction.py``: one row per (threshold, scale), the start alone (scale 0)
+    once and the network as trained as the reference, one of them chosen; a run without anchors
+    and a scale outside [0, 1] are refused."""
     import runpy
 
     run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
                        "model.anchor_geometry=true", "model.anchor_triangulate=3", "model.anchor_frame=camera",
                        "train.anchor_exclude=1", label="anchor-geometry")
-    script = Path(__file__).resolve().parents[1] / "scripts" / "anchor_start.py"
-    runpy.run_path(str(script), run_name="anchor_start")["main"]([str(run_dir)])
-    rows = capsys.readouterr().out.splitlines()
-    assert rows[1].startswith("network") and rows[2].startswith("start (correction off)") and rows[1] != rows[2]
+    script = Path(__file__).resolve().parents[1] / "scripts" / "choose_correction.py"
+    main = runpy.run_path(str(script), run_name="choose_correction")["main"]
+    main([str(run_dir), "--scales", "0,0.5,1", "--thresholds", "0,1000"])
+    rows = capsys.readouterr().out.splitlines()[-5:]
+    assert [tuple(r.split()[:2]) for r in rows] == [("0", "0.00"), ("0", "0.50"), ("0", "1.00"),
+                                                   ("1e+03", "0.50"), ("1e+03", "1.00")]
+    assert rows[0].split()[2:5] != rows[2].split()[2:5]
+    assert rows[3].split()[2:9] == rows[0].split()[2:9]   # a threshold above every shift: the start alone
+    assert sum("<- chosen" in r for r in rows) == 1 and rows[2].split()[8] == "2.000"
     with pytest.raises(SystemExit):
-        runpy.run_path(str(script), run_name="anchor_start")["main"]([str(tiny_run(tmp_path_factory, synth_scene,
-                                                                                  "transcamp"))])
+        main([str(tiny_run(tmp_path_factory, synth_scene, "transcamp"))])
+    with pytest.raises(SystemExit):
+        main([str(run_dir), "--scales", "0,2"])
 
 
 def test_folder_without_intrinsics(run_dir, query_folder, tmp_path):

@@ -87,9 +87,16 @@ def test_import_graph_is_acyclic():
     assert find_cycle(edges) is None, f"import cycle: {' -> '.join(find_cycle(edges))}"
 
 
+# the one exception: `transcamp localize` describes its images in a thread while the modules that
+# import torch load (3-4 s), so those load inside localize.load_pipeline (docs/usage.md, "Speed")
+DEFERRED = {"transcamp.localize": {"transcamp.data", "transcamp.datasets", "transcamp.graph.cache",
+                                   "transcamp.graph.prepare", "transcamp.posefile", "transcamp.predict",
+                                   "transcamp.refine", "transcamp.refine.runs", "transcamp.runs"}}
+
+
 def test_package_imports_are_at_module_top():
-    local = {module_name(p): package_imports(p)[1] for p in PACKAGE.rglob("*.py")}
-    assert {k: v for k, v in local.items() if v} == {}
+    local = {module_name(p): set(package_imports(p)[1]) for p in PACKAGE.rglob("*.py")}
+    assert {k: v for k, v in local.items() if v} == DEFERRED
 
 
 def test_prediction_never_imports_training():

@@ -133,11 +133,13 @@ def _candidate_pairs(anchor_frames: Sequence, nodes: Sequence, index: np.ndarray
 
 
 def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, cache_root, graph_cfg: dict,
-                 progress: bool, sources: Sequence[tuple[Path, list[tuple[str, str]]]] = ()) -> np.ndarray:
+                 progress: bool, sources: Sequence[tuple[Path, list[tuple[str, str]]]] = (),
+                 persist: bool = True) -> np.ndarray:
     """Match every node with its anchors ``index [M,k]`` and read back their geometry ``[M,k,8]``.
 
     ``sources``: graph cache folders that may hold some of the frames' features already, each with
-    its ``(name there, name here)`` pairs (:meth:`GraphCache.adopt_features`)."""
+    its ``(name there, name here)`` pairs (:meth:`GraphCache.adopt_features`); ``persist=False``:
+    write no match files (a cache thrown away afterwards)."""
     used = sorted({int(j) for j in index.flatten()})
     frames = {f.name: f for f in [anchor_frames[j] for j in used] + list(nodes)}
     pairs = _candidate_pairs(anchor_frames, nodes, index)
@@ -147,7 +149,7 @@ def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, ca
         for folder, names in sources:
             target.adopt_features(folder, [(there, here) for there, here in names if here in frames])
     cache = prepare_graph_cache(list(frames.values()), cache_root, graph_cfg, progress=progress, pairs=wanted,
-                                summary=False, keep=True)
+                                summary=False, keep=True, persist=persist)
     return pair_geometry(cache, pairs).reshape(index.shape[0], index.shape[1], GEOMETRY_DIM)
 
 
@@ -158,7 +160,7 @@ def training_geometry(part, cache_root, graph_cfg: dict, progress: bool = True) 
 
 def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_frames: Sequence | None,
                   cache_root, graph_cfg: dict, progress: bool = False,
-                  anchor_cache_root=None) -> tuple[torch.Tensor, torch.Tensor] | None:
+                  anchor_cache_root=None, persist: bool = True) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Anchors of ``frames`` for :func:`transcamp.predict.predict_frames` (``anchors=``), or None when
     the model retrieves its own (no ``model.anchor_geometry``).
 
@@ -168,7 +170,8 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
     (``localize``) are matched under names prefixed with a digest of their folder, so that they
     never collide with a training frame of the same relative name. Their features, and the
     training frames' when ``anchor_cache_root`` (the run's own cache) holds them, are taken from
-    those caches instead of being extracted again.
+    those caches instead of being extracted again. ``persist=False``: the pairs' match files are
+    not written (``cache_root`` is thrown away afterwards).
     """
     if not getattr(model, "anchor_geometry", False):
         return None
@@ -188,5 +191,5 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
         if anchor_cache_root is not None:
             own = graph_cache_dir(anchor_frames, anchor_cache_root)
             sources.append((own, [(f.name, f.name) for f in anchor_frames]))
-    geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress, sources)
+    geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress, sources, persist)
     return index, torch.as_tensor(geometry)

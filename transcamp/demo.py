@@ -271,6 +271,11 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     print(f"[demo] transcamp {verdict} posenet ({beats}) and {verdict_r} retrieval ({beats_retrieval}) on median "
           f"errors; total {times['total']:.1f} s; "
           f"wrote {out / 'table.txt'}, summary.json, cdf.png, trajectory.png")
+    scale = float(configs["transcamp"]["model"].get("correction_scale", 1.0))
+    if scale < 1.0:
+        print(f"[demo] transcamp adds {scale:g} x its learned correction to the anchors' geometric start "
+              "(model.correction_scale, chosen on the validation walks: docs/training.md, \"Shrinking the "
+              "correction\")", flush=True)
     return summary
 
 

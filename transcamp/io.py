@@ -21,7 +21,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 
 from transcamp.errors import TransCampError
 
@@ -64,6 +63,8 @@ def write_atomic_npz(path: str | Path, **arrays) -> Path:
 
 def write_atomic_torch(path: str | Path, obj: Any) -> Path:
     """``torch.save`` of ``obj`` (tensors and plain data only, see ``runs``) written atomically."""
+    import torch  # (on use: readers and `transcamp localize`'s early features must not wait for torch)
+
     buf = io.BytesIO()
     torch.save(obj, buf)
     return write_atomic_bytes(path, buf.getvalue())

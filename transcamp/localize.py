@@ -10,8 +10,9 @@ Graphs: ``--sequential`` (the default for a video) cuts the images, in order, in
 windows of ``--window`` frames and matches each frame with the next ``(window - 1) * skip``
 frames; ``--unordered`` (the default for a folder) gives every image a window of its most similar
 images by backbone descriptor and matches the pairs inside those windows. Features, matches and
-embeddings are computed with the run's graph settings into a temporary cache (``--cache DIR``
-keeps it).
+embeddings are computed with the run's graph settings into a temporary cache, where the matches
+are only held in memory (``--cache DIR`` keeps the cache, match files included, for a rerun).
+The images' local features start in a thread before torch loads (:func:`early_features`).
 
 Output: a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, the training data's units)
 with a ``#`` header naming the run, the input and the mode. A frame whose window gave it no
@@ -30,24 +31,19 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Sequence
 
 import cv2
 import numpy as np
+import yaml
 
 from transcamp.cliargs import add_refine_arguments, refine_request
-from transcamp.data import embed
-from transcamp.datasets import Frame
+from transcamp.config import needs_graph
 from transcamp.errors import TransCampError
-from transcamp.graph.cache import prefetch_features, window_pairs
-from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
+from transcamp.graph.features import FeatureSettings, FeatureThread
 from transcamp.hardware import resolve_device
 from transcamp.io import check_output_file
-from transcamp.posefile import write_poses
-from transcamp.predict import inference_windows, predict_frames
-from transcamp.refine import format_report
-from transcamp.refine.runs import check_refine, refine_run_predictions
-from transcamp.runs import load_run
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
@@ -182,27 +178,71 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
     return K
 
 
+def load_pipeline() -> SimpleNamespace:
+    """What the pipeline calls, from modules that import torch (3-4 s of start-up on a small
+    machine). They load on first use, so that the command describes the images meanwhile
+    (:func:`early_features`); ``import transcamp.localize`` itself does not import torch."""
+    from transcamp.data import embed
+    from transcamp.datasets import Frame
+    from transcamp.graph.cache import prefetch_features, window_pairs
+    from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
+    from transcamp.posefile import write_poses
+    from transcamp.predict import inference_windows, predict_frames
+    from transcamp.refine import format_report
+    from transcamp.refine.runs import check_refine, refine_run_predictions
+    from transcamp.runs import load_run
+
+    return SimpleNamespace(**{f.__name__: f for f in (
+        embed, Frame, prefetch_features, window_pairs, graph_cache_dir, graph_settings, prepare_graph_cache,
+        write_poses, inference_windows, predict_frames, format_report, check_refine, refine_run_predictions,
+        load_run)})
+
+
+def frame_name(path: Path, root: Path) -> str:
+    """A query image's name: its path relative to the input folder."""
+    return path.relative_to(root).as_posix()
+
+
 def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None) -> list:
     """Frames of the query images (identity placeholder poses), in the given order."""
+    Frame = load_pipeline().Frame
+    return [Frame(name=frame_name(p, root), image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
+                  sequence="query" if sequential else "", index=i, split="test", K=K) for i, p in enumerate(paths)]
 
-    frames = []
-    for i, p in enumerate(paths):
-        name = p.relative_to(root).as_posix()
-        frames.append(Frame(name=name, image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
-                            sequence="query" if sequential else "", index=i, split="test", K=K))
-    return frames
+
+def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
+                   pattern: str = "*") -> FeatureThread | None:
+    """Start describing a folder's images in a thread, with the run's feature settings, before
+    the pipeline's modules load (:func:`load_pipeline`); None where the run matches no pairs or
+    the input is not a readable folder of images (:func:`localize` then reports what is wrong)."""
+    run_dir = Path(checkpoint)
+    run_dir = run_dir.parent if run_dir.is_file() else run_dir
+    try:
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8"))
+        graph, model = cfg["graph"], cfg["model"]
+        if not (needs_graph(model["variant"]) or model.get("anchor_geometry")):
+            return None
+        settings = FeatureSettings(graph["features"], int(graph["max_keypoints"]), graph["long_side"])
+        root = Path(images)
+        paths = list_images(root, every, pattern) if root.is_dir() and every >= 1 else []
+    except (OSError, TypeError, KeyError, ValueError, yaml.YAMLError, TransCampError):
+        return None
+    return FeatureThread(settings, [(frame_name(p, root), p.resolve()) for p in paths]) if paths else None
 
 
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
-             pattern: str = "*", progress: bool = True, refine: bool | dict = False) -> LocalizeResult:
+             pattern: str = "*", progress: bool = True, refine: bool | dict = False,
+             early: FeatureThread | None = None) -> LocalizeResult:
     """Predict the poses of a folder of images or a video and write the poses file ``out``.
 
     ``refine``: refine them against the map of the run's training views (a dict: ``refine``
-    settings overriding the run's); needs ``intrinsics``.
+    settings overriding the run's); needs ``intrinsics``. ``early``: features of the images begun
+    before (:func:`early_features`), taken where its settings are the run's.
     """
     check_output_file(out, "--out")
+    P = load_pipeline()
 
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
@@ -214,7 +254,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         raise TransCampError(f"--images {images}: not a folder or a video ({', '.join(VIDEO_EXTS)})")
     sequential = video if sequential is None else sequential
     device = resolve_device(device)
-    run = load_run(checkpoint, device, option="--checkpoint")
+    run = P.load_run(checkpoint, device, option="--checkpoint")
     run_dir = run.run_dir
     window = run.window_size if window is None else int(window)
     skip = run.skip if skip is None else int(skip)
@@ -229,7 +269,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         if K is None:
             raise TransCampError("--refine needs --intrinsics (the 3x3 camera matrix of the images as stored)")
         train = run.training_frames()
-        check_refine([], train, overrides, run)
+        P.check_refine([], train, overrides, run)
     report = None
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-") as tmp:
         work = Path(tmp)
@@ -239,27 +279,36 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             paths, root = list_images(images, every, pattern), images
         frames = query_frames(paths, root, sequential, K)
         cache_root = Path(cache_dir) if cache_dir is not None else work / "cache"
+        persist = cache_dir is not None  # a temporary cache: its matches are only held in memory
+        settings = P.graph_settings(run.config["graph"])
+        computed = None
+        if early is not None:
+            done = early.collect()
+            if early.settings.matches(settings):
+                computed = {f.name: done[f.name] for f in frames if f.name in done}
         features = None  # local features in worker processes while the backbone runs (docs/usage.md, "Speed")
         if run.uses_graph and window > 1:
-            features = prefetch_features(graph_cache_dir(frames, cache_root), graph_settings(run.config["graph"]),
-                                         frames, run.config["graph"].get("workers"))
-        emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
+            features = P.prefetch_features(P.graph_cache_dir(frames, cache_root), settings, frames,
+                                           run.config["graph"].get("workers"), computed)
+        emb = P.embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
         graph = None
         if features is not None:
             features.wait()
-            windows, _ = inference_windows(frames, window, skip, emb, unordered=not sequential)
-            graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
-                                        pairs=window_pairs(frames, windows), summary=False, keep=True)
-        q, t, extras = predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip, device,
-                                      progress=progress, unordered=not sequential, images=run.image_source(),
-                                      anchors=run.anchors(frames, emb, cache_root, progress, train))
+            windows, _ = P.inference_windows(frames, window, skip, emb, unordered=not sequential)
+            graph = P.prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
+                                          pairs=P.window_pairs(frames, windows), summary=False, keep=True,
+                                          persist=persist)
+        q, t, extras = P.predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip,
+                                        device, progress=progress, unordered=not sequential,
+                                        images=run.image_source(),
+                                        anchors=run.anchors(frames, emb, cache_root, progress, train, persist))
         q_raw, t_raw = q, t
         if refine:
-            queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
-                                                                          progress, pairs=[])
-            q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
-                                                  overrides=overrides, progress=progress, train_frames=train,
-                                                  query_embeddings=emb)
+            queries = graph if graph is not None else P.prepare_graph_cache(frames, cache_root, run.config["graph"],
+                                                                            progress, pairs=[])
+            q, t, report = P.refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
+                                                    overrides=overrides, progress=progress, train_frames=train,
+                                                    query_embeddings=emb)
     names = [f.name for f in frames]
     no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)
     mode = "sequential" if sequential else "unordered"
@@ -272,12 +321,12 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
     if report is not None:
         out = Path(out)
-        raw = write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
+        raw = P.write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
                           comment="\n".join(header + ["poses before --refine"]))
         csv_path = report.write_csv(out.with_name(f"{out.stem}_refine.csv"))
-        header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
+        header += [f"{P.format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
-    out = write_poses(out, names, q, t, comment="\n".join(header))
+    out = P.write_poses(out, names, q, t, comment="\n".join(header))
     return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw,
                           extras.get("windows"))
 
@@ -319,11 +368,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    early = early_features(args.checkpoint, args.images, args.every, args.glob)
     result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
                       args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
-                      refine=refine_request(args))
+                      refine=refine_request(args), early=early)
     if result.refine is not None:
-        print(f"transcamp localize: {format_report(result.refine.summary())}")
+        print(f"transcamp localize: {load_pipeline().format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())
     print(f"transcamp localize: {len(result.names)} poses ({result.mode} windows of {result.window}, "
           f"variant {result.variant}) written to {result.out}")

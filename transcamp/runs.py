@@ -174,14 +174,15 @@ class Run:
         return load_section(sections[data_index]).split("train")
 
     def anchors(self, frames: Sequence, embeddings: torch.Tensor, cache_dir=None, progress: bool = True,
-                train_frames: Sequence | None = None):
+                train_frames: Sequence | None = None, persist: bool = True):
         """``predict_frames(anchors=)`` for a model that matches its anchors (``model.anchor_geometry``;
-        ``train_frames``: the run's training split when the caller has read it already), else None."""
+        ``train_frames``: the run's training split when the caller has read it already;
+        ``persist=False``: ``cache_dir`` is temporary, write no match files there), else None."""
         if not getattr(self.model, "anchor_geometry", False):
             return None
         train = self.training_frames() if train_frames is None else list(train_frames)
         return query_anchors(self.model, frames, embeddings, train, self.cache_dir(cache_dir), self.config["graph"],
-                             progress, anchor_cache_root=self.cache_dir())
+                             progress, anchor_cache_root=self.cache_dir(), persist=persist)
 
     def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
                 progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -73,6 +73,24 @@ def test_kept_matches_are_those_on_disk_and_not_read_back(frames, tmp_path):
     assert np.array_equal(back.idx, m.idx[:, ::-1]) and np.allclose(back.rel_init, m.rel_inverse)
 
 
+def test_unpersisted_matches_live_in_memory_only(frames, tmp_path):
+    """persist=False (localize's temporary cache): no match file is written, the cache answers
+    from memory as a written one does (both directions), and a second prepare computes nothing."""
+    names = [f.name for f in frames[:4]]
+    on_disk = prepare_frames(frames[:4], tmp_path / "disk", SETTINGS, pairs="temporal", k=2, progress=False)
+    held = prepare_frames(frames[:4], tmp_path / "mem", SETTINGS, pairs="temporal", k=2, progress=False,
+                          keep=True, persist=False)
+    assert list(held.match_dir.glob("*.npz")) == [] and any(held.feature_dir.glob("*.npz"))
+    assert held.graph(names).equals(on_disk.graph(names))
+    assert all(held.has_pair(b, a) for a, b in held.pairs)
+    held.prepare(frames[:4], held.pairs, progress=False)
+    assert held.last_run["pairs_computed"] == 0
+    a, b = names[0], names[1]
+    assert np.array_equal(held.match(b, a).idx, on_disk.match(b, a).idx)
+    with pytest.raises(ValueError, match="keep_computed"):
+        GraphCache(tmp_path / "other", SETTINGS, persist=False)
+
+
 def test_statistics_are_reused_until_something_is_computed(frames, tmp_path, monkeypatch):
     first = prepare_frames(frames[:5], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False)
     calls = []

@@ -110,6 +110,46 @@ def test_camera_frame_correction_moves_along_the_anchor_camera_axes():
         ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", anchor_frame="anchor")
 
 
+@pytest.mark.parametrize("frame", ["camera", "world"])
+def test_correction_is_shrunk_at_prediction_only(frame):
+    """``model.correction_scale``: with a constant head output, the translation at scale s is the
+    start plus s times the full correction; 0 is the start alone (the head's last layer zeroed).
+    ``model.correction_threshold`` τ: the factor is ``1 − τ/|dt|`` below the shift's size, 0 above.
+    Training ignores both, so the loss still sees the whole correction."""
+    model = anchored(anchor_frame=frame)
+    torch.nn.init.zeros_(model.abs_head.mlp[2].weight)   # every node's correction is the bias
+    with torch.no_grad():
+        model.abs_head.mlp[2].bias.copy_(torch.tensor([0.0, 0.05, -0.02, 0.1, 0.3, -0.2, 0.5]))
+    batch = random_batch(sizes=(4, 2), seed=6)
+    mask = batch["node_mask"]
+    full = model(batch)
+    model.correction_scale = 0.0
+    start = model(batch)
+    model.correction_scale = 0.5
+    half = model(batch)
+    want = 0.5 * (start["t"] + full["t"])
+    assert torch.allclose(half["t"][mask], want[mask], atol=1e-5)
+    assert not torch.allclose(half["t"][mask], full["t"][mask], atol=1e-3)
+    shift = float(torch.tensor([0.3, -0.2, 0.5]).norm())
+    model.correction_scale, model.correction_threshold = 1.0, 0.25 * shift
+    assert torch.allclose(model(batch)["t"][mask], (start["t"] + 0.75 * (full["t"] - start["t"]))[mask], atol=1e-5)
+    model.correction_threshold = 1.01 * shift
+    assert torch.allclose(model(batch)["t"][mask], start["t"][mask], atol=1e-6)
+    model.correction_threshold = 0.0
+    zeroed = anchored(anchor_frame=frame)
+    torch.nn.init.zeros_(zeroed.abs_head.mlp[2].weight)
+    torch.nn.init.zeros_(zeroed.abs_head.mlp[2].bias)
+    assert torch.allclose(start["q"][mask], zeroed(batch)["q"][mask], atol=1e-6)
+    assert torch.allclose(start["t"][mask], zeroed(batch)["t"][mask], atol=1e-6)
+    model.train()   # (no dropout: model.dropout is 0)
+    assert torch.allclose(model(batch)["t"][mask], full["t"][mask], atol=1e-5)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(TransCampError, match="correction_scale"):
+            ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", correction_scale=bad)
+    with pytest.raises(TransCampError, match="correction_threshold"):
+        ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", correction_threshold=-1.0)
+
+
 def test_votes_average_the_passes_of_the_nearest_anchors():
     model = anchored(bank=10)
     batch = random_batch(sizes=(5, 3), seed=7)

@@ -23,7 +23,7 @@ the geometric refinement per query frame on a real capture (``bench.refine_speed
 process, from images on disk to the poses file: ``M`` frames rendered at ``--size``, a run of the
 packaged ``--localize-config`` (untrained: speed does not depend on the weights), a fresh cache,
 ``--sequential`` and ``--unordered`` alternating, ``--localize-repeats`` times each; frames/s =
-``M`` / wall time (median, min, max), next to the start-up time (``import transcamp.localize`` in a
+``M`` / wall time (median, min, max), next to the start-up time (``transcamp.localize.load_pipeline()`` in a
 fresh process).
 
 Times are medians over ``--repeats`` runs (after one warm-up for the networks); memory is the peak over the timed
@@ -276,9 +276,11 @@ def profile_window(pipe: Pipeline, n: int, top: int = 12) -> dict:
 
 
 def startup_seconds() -> float:
-    """Wall time of a fresh ``python -c 'import transcamp.localize'`` (the command's start-up)."""
+    """Wall time of a fresh process that loads ``transcamp localize``'s pipeline modules (torch and
+    the network: the command's start-up, which it spends describing the images in a thread)."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import transcamp.localize"], check=True, capture_output=True)
+    subprocess.run([sys.executable, "-c", "import transcamp.localize as L; L.load_pipeline()"], check=True,
+                   capture_output=True)
     return time.perf_counter() - t0
 
 

@@ -34,13 +34,12 @@ import torch
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
-from transcamp.graph.features import GLOBAL_SIZE, Keypoints
+from transcamp.graph.features import GLOBAL_SIZE, Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch
 from transcamp.graph.settings import FEATURE_KEYS, GraphSettings
 from transcamp.graph.viewgraph import FIELDS, ViewGraph, build_graph
 from transcamp.graph.workers import (
     PAIR_CHUNK,
-    feature_arrays,
     features_task,
     pair_arrays,
     pair_match,
@@ -95,13 +94,18 @@ class FeaturePrefetch:
 
 
 def prefetch_features(cache_dir: str | Path, settings: GraphSettings, frames: Sequence,
-                      workers: int | None = None) -> FeaturePrefetch:
+                      workers: int | None = None, computed: dict | None = None) -> FeaturePrefetch:
     """Start computing the missing features of ``frames`` in worker processes and return at once.
 
     For a caller with other work first (``localize``: the backbone): the features are ready
-    (``wait()``) by the time the graph cache is prepared, which then only matches.
+    (``wait()``) by the time the graph cache is prepared, which then only matches. ``computed``:
+    feature arrays by frame name done already with these settings (``FeatureThread.collect()``),
+    written first.
     """
-    return FeaturePrefetch(GraphCache(cache_dir, settings), list(frames), workers)
+    cache = GraphCache(cache_dir, settings)
+    if computed:
+        cache.write_features(computed)
+    return FeaturePrefetch(cache, list(frames), workers)
 
 
 def select_pairs(
@@ -176,12 +180,18 @@ class GraphCache:
 
     def __init__(
         self, cache_dir: str | Path, settings: GraphSettings | None = None, keypoint_memo: int = 128,
-        keep_computed: bool = False,
+        keep_computed: bool = False, persist: bool = True,
     ):
         """``keep_computed``: hold the matches :meth:`prepare` computes in memory, for a caller
-        that reads them back at once (``localize``: 1-2 ms a pair saved), as well as writing them."""
+        that reads them back at once (``localize``: 1-2 ms a pair saved), as well as writing them.
+        ``persist=False`` (needs ``keep_computed``): only hold them, never write match files, for a
+        cache that is thrown away afterwards (``localize`` without ``--cache``: writing took the
+        parent 3-5 ms a pair, more than the pool took to compute one)."""
+        if not persist and not keep_computed:
+            raise ValueError("GraphCache(persist=False) needs keep_computed=True: the matches would be lost")
         self.root = Path(cache_dir)
         self.keep_computed = keep_computed
+        self.persist = persist
         if settings is None:
             cur = self.root / "current.json"
             if not cur.exists():
@@ -223,7 +233,7 @@ class GraphCache:
         return self.feature_path(name).exists()
 
     def has_pair(self, a: str, b: str) -> bool:
-        return self.pair_path(a, b).exists()
+        return (not self.persist and self._pairs.get(canonical(a, b)) is not None) or self.pair_path(a, b).exists()
 
     # features -------------------------------------------------------------
     def adopt_features(self, source_dir: str | Path, names: Sequence[tuple[str, str]]) -> int:
@@ -245,6 +255,14 @@ class GraphCache:
                 write_atomic_bytes(dst, src.read_bytes())
             taken += 1
         return taken
+
+    def write_features(self, computed: dict[str, dict[str, np.ndarray]]) -> int:
+        """Write feature files computed elsewhere (:class:`~transcamp.graph.features.FeatureThread`
+        with these settings), by frame name; frames this cache has already are left alone."""
+        todo = [name for name in computed if not self.has_features(name)]
+        for name in todo:
+            write_atomic_npz(self.feature_path(name), **computed[name])
+        return len(todo)
 
     def _checked_feature_path(self, name: str) -> Path:
         path = self.feature_path(name)
@@ -356,12 +374,14 @@ class GraphCache:
             done = iter(todo_p)
             for chunk in chunks:
                 for arrays, (a, b) in zip(chunk, done):
-                    write_atomic_npz(self.pair_path(a, b), **arrays)
+                    if self.persist:
+                        write_atomic_npz(self.pair_path(a, b), **arrays)
                     self._graphs.clear()
                     for key in ((a, b), (b, a)):
                         self._pairs.pop(key, None)
-                    if self.keep_computed:
-                        self._pairs[(a, b)], self._pair_seconds[(a, b)] = pair_match(arrays), float(arrays["seconds"])
+                    if self.keep_computed:  # (the arrays are those of the canonical order)
+                        key = canonical(a, b)
+                        self._pairs[key], self._pair_seconds[key] = pair_match(arrays), float(arrays["seconds"])
                     bar.update()
                     if callback:
                         callback("pair", f"{a}|{b}")

@@ -9,6 +9,8 @@ normalised coordinate of ``x`` in an image ``w`` wide is ``(2 x + 1) / w - 1`` â
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -138,3 +140,64 @@ def global_descriptor(kp_gray: np.ndarray) -> np.ndarray:
     )
     g -= g.mean()
     return (g / max(float(np.linalg.norm(g)), 1e-6)).astype(np.float32)
+
+
+def feature_arrays(settings, image: str | Path, name: str) -> dict[str, np.ndarray]:
+    """The feature file of one image: local features, global descriptor, time taken.
+
+    ``settings``: anything with the feature settings' fields (``GraphSettings``, :class:`FeatureSettings`).
+    """
+    t0 = time.perf_counter()
+    gray, scale = load_gray(image, settings.long_side)
+    kp = extract(gray, settings.features, settings.max_keypoints)
+    glob = global_descriptor(gray)
+    sec = time.perf_counter() - t0
+    return dict(xy=kp.xy, desc=kp.desc, size=np.array(kp.size, np.int64), scale=np.array(scale, np.float64),
+                response=kp.response, glob=glob, seconds=np.float64(sec), name=np.array(name))
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """The settings that change a feature file (``GraphSettings``' ``FEATURE_KEYS``), without the rest."""
+
+    features: str
+    max_keypoints: int
+    long_side: int | None
+
+    def matches(self, settings) -> bool:
+        return (self.features, self.max_keypoints, self.long_side) == (
+            settings.features, settings.max_keypoints, settings.long_side)
+
+
+class FeatureThread:
+    """Feature files of ``images [(name, path)]``, in order, computed in a background thread.
+
+    ``transcamp localize`` starts one before it imports torch and the network (3-4 s on a small
+    machine): OpenCV releases the interpreter lock while it decodes and runs SIFT, so the images
+    are described on the core the imports leave idle. :meth:`collect` stops after the image in
+    hand and returns what is done; the pool computes the rest. An image that fails is left to
+    the pool, which reports it.
+    """
+
+    def __init__(self, settings: FeatureSettings, images: list[tuple[str, Path]]):
+        self.settings = settings
+        self._images = list(images)
+        self._done: dict[str, dict[str, np.ndarray]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="transcamp-features", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        for name, path in self._images:
+            if self._stop.is_set():
+                return
+            try:
+                self._done[name] = feature_arrays(self.settings, path, name)
+            except Exception:  # noqa: BLE001 - the pool extracts this image again and reports its error
+                return
+
+    def collect(self) -> dict[str, dict[str, np.ndarray]]:
+        """Stop, and the feature arrays of the images done, by name."""
+        self._stop.set()
+        self._thread.join()
+        return dict(self._done)

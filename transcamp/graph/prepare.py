@@ -52,19 +52,20 @@ def graph_cache_dir(frames: Sequence, cache_root: str | Path) -> Path:
 
 def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dict, progress: bool = True,
                         pairs: Sequence[tuple[str, str]] | None = None, summary: bool = True,
-                        keep: bool = False) -> GraphCache:
+                        keep: bool = False, persist: bool = True) -> GraphCache:
     """Features and matches of ``frames`` (one split) in the dataset's graph cache -> :class:`GraphCache`.
 
     Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` (temporal pairs a multiple
     of ``graph.skip`` apart: :func:`pair_stride`) unless ``pairs`` names exactly the pairs to match
     (``localize``, ``Run.predict``: only those their windows use). ``summary=False``
     skips the statistics (they read every feature and match file back: ~1 s per 100 frames).
-    ``keep``: the returned cache holds the matches it computed in memory (``GraphCache(keep_computed=)``).
+    ``keep``: the returned cache holds the matches it computed in memory (``GraphCache(keep_computed=)``);
+    ``persist=False`` (with ``keep``): it only holds them, writing no match files (``GraphCache(persist=)``).
     """
     return prepare_frames(frames, graph_cache_dir(frames, cache_root), graph_settings(graph_cfg),
                           pairs=graph_cfg["pairs"], k=neighbour_count(graph_cfg), stride=pair_stride(graph_cfg),
                           r=int(graph_cfg["retrieval_pairs"]), progress=progress, selected=pairs,
-                          workers=graph_cfg.get("workers"), summary=summary, keep=keep)
+                          workers=graph_cfg.get("workers"), summary=summary, keep=keep, persist=persist)
 
 
 def prepare_frames(
@@ -81,6 +82,7 @@ def prepare_frames(
     summary: bool = True,
     keep: bool = False,
     stride: int = 1,
+    persist: bool = True,
 ) -> GraphCache:
     """Features for every frame, then matches of the selected pairs (see :func:`select_pairs`).
 
@@ -89,14 +91,14 @@ def prepare_frames(
     ``current.json`` in ``cache_dir``. The returned cache has
     ``pairs`` (selected) and ``summary`` (statistics) attributes. ``selected`` replaces the
     pair selection with an explicit list of frame-name pairs. ``workers``: processes for features
-    and matching (see :meth:`GraphCache.prepare`); ``keep``: see :class:`GraphCache` (``keep_computed``);
+    and matching (see :meth:`GraphCache.prepare`); ``keep``, ``persist``: see :class:`GraphCache` (``keep_computed``);
     ``stride``: see :func:`select_pairs`.
     """
     frames = list(frames)
     if not frames:
         raise TransCampError("prepare: no frames to prepare")
     settings = settings or GraphSettings()
-    cache = GraphCache(cache_dir, settings, keep_computed=keep)
+    cache = GraphCache(cache_dir, settings, keep_computed=keep, persist=persist)
     cache.prepare(frames, [], progress=progress, callback=callback, workers=workers)
     if selected is None:
         need_glob = pairs == "retrieval" or (pairs == "temporal" and r > 0)

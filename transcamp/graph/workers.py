@@ -1,7 +1,7 @@
 """What one feature file or match file holds, computed alike in the parent and in the worker pool.
 
 :class:`transcamp.graph.cache.GraphCache` writes the files; the functions here compute their
-arrays (:func:`feature_arrays`, :func:`pair_arrays`) and read them (:func:`read_keypoints`,
+arrays (:func:`transcamp.graph.features.feature_arrays`, :func:`pair_arrays`) and read them (:func:`read_keypoints`,
 :func:`pair_match`, :func:`read_match_file`), and :func:`worker_pool` runs them in forked processes.
 """
 
@@ -19,21 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from transcamp.graph.features import Keypoints, extract, global_descriptor, load_gray
+from transcamp.graph.features import Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.settings import GraphSettings
 from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
-
-
-def feature_arrays(settings: GraphSettings, image: str | Path, name: str) -> dict[str, np.ndarray]:
-    """The feature file of one image: local features, global descriptor, time taken."""
-    t0 = time.perf_counter()
-    gray, scale = load_gray(image, settings.long_side)
-    kp = extract(gray, settings.features, settings.max_keypoints)
-    glob = global_descriptor(gray)
-    sec = time.perf_counter() - t0
-    return dict(xy=kp.xy, desc=kp.desc, size=np.array(kp.size, np.int64), scale=np.array(scale, np.float64),
-                response=kp.response, glob=glob, seconds=np.float64(sec), name=np.array(name))
 
 
 def read_keypoints(path: str | Path, method: str) -> Keypoints:

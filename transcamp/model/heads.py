@@ -26,7 +26,8 @@ class AbsolutePoseHead(nn.Module):
     """Refines the node pose part: ``p_i' = p_i + MLP(h_i)``; ``ω_i = canon(p_i'[:4]/|p_i'[:4]|)``.
 
     ``h [B,N,D]``, ``p [B,N,7]`` (the learning part, identity/zero at input) ->
-    ``(q [B,N,4] unit with w >= 0, t [B,N,3])``.
+    ``(q [B,N,4] unit with w >= 0, t [B,N,3])``. :meth:`compose` adds a correction already
+    computed (an anchored model shrinks ``MLP(h)`` first at prediction).
     """
 
     def __init__(self, dim: int):
@@ -34,7 +35,10 @@ class AbsolutePoseHead(nn.Module):
         self.mlp = _mlp(dim, dim, 7)
 
     def forward(self, h: torch.Tensor, p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        out = p + self.mlp(h)
+        return self.compose(p, self.mlp(h))
+
+    def compose(self, p: torch.Tensor, d: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        out = p + d
         return unit_canonical(out[..., :4]), out[..., 4:]
 
 

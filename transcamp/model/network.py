@@ -67,6 +67,8 @@ class ModelConfig:
     anchor_frame: str = "camera"           # "camera" | "world": the frame of the regressed correction
     anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
     anchor_triangulate: int = 0            # >= 2: centre starts where the rays from the k nearest anchors meet
+    correction_scale: float = 1.0          # anchored prediction: p ⊕ s·Δ, the learned correction shrunk by s
+    correction_threshold: float = 0.0      # anchored prediction: Δ soft-thresholded by the size of its shift
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -96,6 +98,12 @@ class ModelConfig:
         if self.anchor_triangulate < 0 or self.anchor_triangulate == 1:
             raise TransCampError(f"model.anchor_triangulate must be 0 (off) or >= 2 anchors, got "
                                  f"{self.anchor_triangulate}")
+        if not 0.0 <= self.correction_scale <= 1.0:
+            raise TransCampError(f"model.correction_scale must be in [0, 1] (0: the anchors' start alone, 1: the "
+                                 f"correction as trained), got {self.correction_scale}")
+        if not self.correction_threshold >= 0.0:
+            raise TransCampError(f"model.correction_threshold must be >= 0 (normalised translation units; 0: "
+                                 f"off), got {self.correction_threshold}")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -189,6 +197,8 @@ class TransCamP(nn.Module):
         self.anchored = cfg.anchor != "none" and cfg.variant != "posenet"  # PoseNet regresses each image alone
         self.anchor_votes = int(cfg.anchor_votes)
         self.camera_correction = self.anchored and cfg.anchor_frame == "camera"
+        self.correction_scale = float(cfg.correction_scale) if self.anchored else 1.0
+        self.correction_threshold = float(cfg.correction_threshold) if self.anchored else 0.0
         self.anchor_geometry = self.anchored and cfg.anchor_geometry
         self.anchor_triangulate = int(cfg.anchor_triangulate) if self.anchor_geometry else 0
         anchor_in = ((cfg.input_dim if self.anchored else 0) + (4 if self.anchor_geometry else 0)
@@ -299,13 +309,28 @@ class TransCamP(nn.Module):
         p = torch.where(node_mask.unsqueeze(-1), pose, identity)
         return torch.cat(extra, -1) * keep, p
 
-    def _camera_correction(self, h: torch.Tensor, p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """``anchor_frame="camera"``: the head's 7 outputs are a rotation and a shift in the anchor's
-        camera frame, ``R = R_a dR`` and ``t = t_a + R_a dt``: a step forward looks alike anywhere
-        in the scene, so the correction need not depend on where the anchor is."""
-        d = self.abs_head.mlp(h)
+    def _shrunk(self, d: torch.Tensor) -> torch.Tensor:
+        """The head's correction ``d [B,N,7]`` as prediction applies it (training: as it is).
+
+        ``correction_threshold τ`` soft-thresholds it by the size of its shift: ``d · max(0, 1 −
+        τ/|d_t|)``, so a node whose start the network would move by less than τ keeps its start and
+        a larger move is shortened by τ (the correction is sparse: most starts are good, a few are
+        off); ``correction_scale s`` then multiplies it. Both are chosen on validation.
+        """
+        if self.training:
+            return d
+        gate = torch.full_like(d[..., :1], self.correction_scale)
+        if self.correction_threshold > 0.0:
+            shift = torch.linalg.vector_norm(d[..., 4:], dim=-1, keepdim=True).clamp_min(1e-12)
+            gate = gate * (1.0 - self.correction_threshold / shift).clamp_min(0.0)
+        return d * gate
+
+    def _camera_correction(self, d: torch.Tensor, p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``anchor_frame="camera"``: the correction's 7 values ``d`` are a rotation and a shift in the
+        anchor's camera frame, ``R = R_a dR`` and ``t = t_a + R_a dt``: a step forward looks alike
+        anywhere in the scene, so the correction need not depend on where the anchor is."""
         qa = p[..., :4]
-        dq = unit_canonical(d[..., :4] + _identity_pose(h.shape[0], h.shape[1], h)[..., :4])
+        dq = unit_canonical(d[..., :4] + _identity_pose(d.shape[0], d.shape[1], d)[..., :4])
         return unit_canonical(quat_multiply_tensor(qa, dq)), p[..., 4:] + _quat_rotate(qa, d[..., 4:])
 
     # ------------------------------------------------------------------ inputs
@@ -426,10 +451,13 @@ class TransCamP(nn.Module):
         if temporal is not None:
             h = temporal(h, batch["order"], node_mask)
 
+        d = self.abs_head.mlp(h)
+        if self.anchored:
+            d = self._shrunk(d)
         if self.camera_correction:
-            q, t = self._camera_correction(h, p)
+            q, t = self._camera_correction(d, p)
         else:
-            q, t = self.abs_head(h, p)
+            q, t = self.abs_head.compose(p, d)
         q = torch.where(node_mask.unsqueeze(-1), q, p[..., :4])
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)

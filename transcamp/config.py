@@ -32,6 +32,8 @@ OPTIMIZERS = ("sgd", "adam", "adamw")
 FREEZE_MODES = ("all", "partial", "none")
 # where a frozen backbone runs on the CPU (transcamp.model.runtime; docs/usage.md, "Speed")
 BACKBONE_RUNTIMES = ("auto", "torch", "onnxruntime", "openvino")
+FEATURE_METHODS = ("sift", "orb")  # graph.features (graph/features.py)
+TWO_VIEW_ESTIMATORS = ("lo-ransac", "magsac", "ransac")  # graph.ransac (graph/matching.py's RANSAC_METHODS)
 
 DEFAULTS: dict[str, Any] = {
     "data": {
@@ -416,6 +418,10 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
     if cfg["train"]["loader_workers"] is not None:
         number("train.loader_workers", cfg["train"]["loader_workers"], integer=True)
         need(cfg["train"]["loader_workers"] >= 0, "train.loader_workers", "must be >= 0")
+    need(cfg["graph"]["features"] in FEATURE_METHODS, "graph.features",
+         f"unknown feature method {cfg['graph']['features']!r} (one of {', '.join(FEATURE_METHODS)})")
+    need(cfg["graph"]["ransac"] in TWO_VIEW_ESTIMATORS, "graph.ransac",
+         f"unknown two-view estimator {cfg['graph']['ransac']!r} (one of {', '.join(TWO_VIEW_ESTIMATORS)})")
     need(cfg["backbone"]["runtime"] in BACKBONE_RUNTIMES, "backbone.runtime",
          f"unknown runtime {cfg['backbone']['runtime']!r} (one of {', '.join(BACKBONE_RUNTIMES)})")
     ref = cfg["refine"]

@@ -116,7 +116,8 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys, monkeypa
     assert json.loads((out / "results.json").read_text())["captures"][cap]["variants"] == entry["variants"]
 
     assert bench(data, cap, out, "--set", "train.batch=3") == 2
-    assert "--force" in capsys.readouterr().err
+    clash = capsys.readouterr()
+    assert "--force" in clash.err and "caches" not in clash.out   # (said before any cache is prepared)
 
     # two runs at once, in worker processes (the anchors' pairs matched before, in this one): posenet,
     # which has no anchors, trains the same network as in this process

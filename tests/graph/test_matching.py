@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from transcamp.config import FEATURE_METHODS, TWO_VIEW_ESTIMATORS, load_config
 from transcamp.errors import TransCampError
-from transcamp.graph.features import extract_file
-from transcamp.graph.matching import invert_rel, match_pair, mutual_ratio_matches
+from transcamp.graph.features import METHODS, extract_file
+from transcamp.graph.matching import RANSAC_METHODS, invert_rel, match_pair, mutual_ratio_matches
 from transcamp.graph.settings import GraphSettings
 from transcamp.poses import quat_to_matrix
 
@@ -168,6 +169,11 @@ def test_an_unknown_estimator_is_refused_naming_the_setting(kitti):
         match_pair(kps[0], kps[1], ransac="prosac")
     with pytest.raises(TransCampError, match="--ransac: unknown method 'prosac'"):
         GraphSettings(ransac="prosac")
+    # a config names the setting as soon as it is read, before any work is done
+    assert tuple(RANSAC_METHODS) == TWO_VIEW_ESTIMATORS and METHODS == FEATURE_METHODS
+    for key, value in (("graph.ransac", "prosac"), ("graph.features", "surf")):
+        with pytest.raises(TransCampError, match=rf"--set {key}={value}: {key}: unknown .*'{value}'"):
+            load_config("fox", ["data.root=x", f"{key}={value}"])
 
 
 def test_no_intrinsics_no_rel_init(kitti):

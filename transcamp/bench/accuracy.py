@@ -146,6 +146,13 @@ def _stored(cfg: dict, run_dir: Path, refine: bool) -> dict | None:
     return stored
 
 
+def check_run_dir(cfg: dict, run_dir: Path, refine: bool) -> None:
+    """Raise as :func:`bench_run` would when ``run_dir`` holds a run (finished or cut short) of
+    another config: called for every planned run before any cache is prepared."""
+    if _stored(cfg, run_dir, refine) is None and (run_dir / "checkpoint.pt").is_file():
+        _check_same(load_config(run_dir / "config.yaml"), cfg, run_dir)
+
+
 def _reusable(stored: dict, cfg: dict, thresholds, test_skip: int | None, refine: bool) -> bool:
     """Whether a stored record already scores the run as asked (test skip, refinement, recall levels)."""
     same_refine = not refine or _plain_refine(stored["config"]) == _plain_refine(cfg)
@@ -406,6 +413,15 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
     def config(variant: str, seed: int) -> dict:
         return load_config(spec.config, sets + [f"model.variant={variant}", f"train.seed={seed}"])
 
+    planned = []
+    for variant in variants:
+        base, refine = variant.removesuffix(REFINE_SUFFIX), variant.endswith(REFINE_SUFFIX)
+        for seed in seeds[:1] if base == "retrieval" else seeds:
+            run_dir = out / capture / (base if base == "retrieval" else f"{base}-seed{seed}")
+            planned.append((variant, seed, config(base, seed), run_dir, refine))
+            if not args.force:  # a clash is reported before the caches are prepared
+                check_run_dir(planned[-1][2], run_dir, refine)
+
     print(f"[bench accuracy] {capture}", flush=True)
     progress = not args.no_progress
     parts, prepare_seconds = _prepare(
@@ -436,12 +452,8 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
     }
     plan = CapturePlan(entry, part.units, len(part.test), th.key, [t.key for t in levels])
     del parts
-    for variant in variants:
-        base, refine = variant.removesuffix(REFINE_SUFFIX), variant.endswith(REFINE_SUFFIX)
-        for seed in seeds[:1] if base == "retrieval" else seeds:
-            run_dir = out / capture / (base if base == "retrieval" else f"{base}-seed{seed}")
-            plan.runs.append((variant, seed, (config(base, seed), run_dir, thresholds, args.device, args.force,
-                                              progress, args.test_skip, refine)))
+    plan.runs = [(variant, seed, (cfg, run_dir, thresholds, args.device, args.force, progress, args.test_skip,
+                                  refine)) for variant, seed, cfg, run_dir, refine in planned]
     return plan
 
 

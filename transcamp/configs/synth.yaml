@@ -34,7 +34,7 @@ model:
   anchor_geometry: true  # ... turned by the two-view rotation of the pair, with its direction as input
   anchor_votes: 5     # prediction: the mean over the 5 most similar training frames as anchors
   anchor_triangulate: 8  # the centre starts where the rays from the 8 most similar training frames meet
-  correction_scale: 0.0  # prediction: the start alone; the learned correction cost accuracy on the validation walks (docs/training.md, "Shrinking the correction")
+  correction_scale: 0.0  # prediction: the start alone (docs/training.md, "Shrinking the correction")
 optim:
   name: adamw
   lr_start: 1.0e-3

@@ -17,10 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from transcamp.config import FEATURE_METHODS
 from transcamp.errors import TransCampError
 from transcamp.io import read_gray
 
-METHODS = ("sift", "orb")
+METHODS = FEATURE_METHODS
 GLOBAL_SIZE = 16  # side of the thumbnail behind the global descriptor
 
 

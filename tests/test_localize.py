@@ -13,6 +13,7 @@ from helpers import assert_localize_matches_eval, tiny_run
 
 from transcamp import cli
 from transcamp.errors import TransCampError
+from transcamp.evaluate import load_run_dataset
 from transcamp.graph.features import feature_arrays
 from transcamp.graph.prepare import graph_settings
 from transcamp.localize import decode_video, early_features, list_images, localize, read_no_edges
@@ -132,6 +133,41 @@ def test_choose_correction_script_scores_each_setting_and_picks_one(tmp_path_fac
         main([str(tiny_run(tmp_path_factory, synth_scene, "transcamp"))])
     with pytest.raises(SystemExit):
         main([str(run_dir), "--scales", "0,2"])
+
+
+def test_eval_and_localize_take_another_correction_without_training(tmp_path_factory, synth_scene, tmp_path,
+                                                                     capsys):
+    """``--correction-scale`` / ``--correction-threshold``: eval predicts with the run's correction
+    scaled (1: the network as trained, unlike the run's own 0, whose poses are those of the model
+    with its scale at 0), records it, and localize says so in its header; a run without anchors
+    and a scale outside [0, 1] are refused by name."""
+    import json
+
+    run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
+                       "model.anchor_geometry=true", "model.anchor_triangulate=3", "model.anchor_frame=camera",
+                       "train.anchor_exclude=1", label="anchor-geometry")
+    common = ["eval", "--run", str(run_dir), "--no-graph-plot", "--quiet", "--skip", "1"]
+    assert load_run(run_dir).model.correction_scale == 0.0   # synth.yaml's
+    assert cli.main(common + ["--out", str(tmp_path / "full"), "--correction-scale", "1"]) == 0
+    assert cli.main(common + ["--out", str(tmp_path / "start")]) == 0
+    full, start = (read_poses(tmp_path / d / "predictions.txt") for d in ("full", "start"))
+    run = load_run(run_dir)
+    run.model.correction_scale = 1.0
+    frames = load_run_dataset(run)[0].split("test")
+    q, t, _ = run.predict(frames, progress=False, skip=1)
+    assert np.allclose(full.t, t, atol=1e-6) and not np.array_equal(full.t, start.t)
+    assert json.loads((tmp_path / "full" / "metrics.json").read_text())["correction"] == {
+        "correction_scale": 1.0, "correction_threshold": 0.0}
+    out = tmp_path / "loc.txt"
+    assert cli.main(["localize", "--checkpoint", str(run_dir), "--images", str(synth_scene / "seq-03"), "--glob",
+                     "*.color.png", "--out", str(out), "--quiet", "--correction-threshold", "0.5"]) == 0
+    assert "learned correction: scale 0, threshold 0.5" in out.read_text()
+    capsys.readouterr()
+    assert cli.main(common + ["--correction-scale", "2"]) == 2
+    assert "--correction-scale must be in [0, 1]" in capsys.readouterr().err
+    plain = tiny_run(tmp_path_factory, synth_scene, "transcamp")
+    assert cli.main(["eval", "--run", str(plain), "--quiet", "--correction-scale", "0"]) == 2
+    assert "has no anchors" in capsys.readouterr().err
 
 
 def test_folder_without_intrinsics(run_dir, query_folder, tmp_path):

@@ -50,3 +50,14 @@ def refine_request(args) -> bool | dict:
             raise TransCampError(f"--refine-set {text!r}: unknown refine setting (known: {', '.join(sorted(known))})")
         out[parts[0]] = value
     return out
+
+
+def add_correction_arguments(parser) -> None:
+    """``--correction-scale S`` and ``--correction-threshold T`` (eval and localize): an anchored
+    run's ``model.correction_scale`` / ``correction_threshold`` for this command."""
+    parser.add_argument("--correction-scale", type=float, default=None, metavar="S",
+                        help="anchored runs: add S (0-1) times the learned correction to the geometric start "
+                             "(default: the run's model.correction_scale; 0: the start alone)")
+    parser.add_argument("--correction-threshold", type=float, default=None, metavar="T",
+                        help="anchored runs: drop corrections whose shift is below T, shorten the rest by T "
+                             "(normalised units; default: the run's model.correction_threshold)")

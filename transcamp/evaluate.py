@@ -35,7 +35,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from transcamp.cliargs import add_refine_arguments, refine_request
+from transcamp.cliargs import add_correction_arguments, add_refine_arguments, refine_request
 from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
@@ -186,14 +186,16 @@ def _pick_window(extras: dict, requested: int | None) -> int | None:
 def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path | None = None, device: str = "auto",
                  cache_dir: str | Path | None = None, thresholds=None, graph_plot: bool = True,
                  graph_window: int | None = None, data_index: int = 0, progress: bool = True,
-                 label: str | None = None, skip: int | None = None, refine: bool | dict = False) -> EvalResult:
+                 label: str | None = None, skip: int | None = None, refine: bool | dict = False,
+                 correction: dict | None = None) -> EvalResult:
     """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
 
     ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
     Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
     ``refine``: refine the predictions against the map of the training views (a dict: ``refine``
-    settings overriding the run's).
+    settings overriding the run's). ``correction``: ``{"scale": S, "threshold": T}`` for an
+    anchored run (:meth:`Run.set_correction`; None keeps the run's).
     """
 
     if skip is not None and int(skip) < 1:
@@ -203,6 +205,7 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     device = resolve_device(device)
     run_dir = Path(run_dir)
     run = load_run(run_dir, device)
+    shrink = run.set_correction(**(correction or {}))
     skip = run.skip if skip is None else int(skip)
     ds, normalizer = load_run_dataset(run, data_index)
     frames = ds.split(split)
@@ -239,6 +242,8 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     has_graph = _has_graph_layers(run.model)
     summary.update(pred=str(pred_path), gt=str(gt_path), run=str(run_dir), variant=run.variant, step=run.step,
                    split=split, skip=skip, graph=graph_statistics(extras, has_graph))
+    if shrink:
+        summary["correction"] = shrink
     (out / "metrics.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     te = np.array([r["translation_error"] for r in rows])
     re_deg = np.array([r["rotation_error_deg"] for r in rows])
@@ -313,6 +318,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     add_refine_arguments(parser, "refine the poses geometrically against a map of the training views (needs "
                                  "intrinsics; see docs/refine.md): predictions.txt refined, predictions_raw.txt raw, "
                                  "refine.csv")
+    add_correction_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -320,7 +326,8 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate_run(args.run, args.split, args.out, args.device, args.cache,
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
-                          skip=args.skip, refine=refine_request(args))
+                          skip=args.skip, refine=refine_request(args),
+                          correction={"scale": args.correction_scale, "threshold": args.correction_threshold})
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

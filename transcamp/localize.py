@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 import yaml
 
-from transcamp.cliargs import add_refine_arguments, refine_request
+from transcamp.cliargs import add_correction_arguments, add_refine_arguments, refine_request
 from transcamp.config import needs_graph
 from transcamp.errors import TransCampError
 from transcamp.graph.features import FeatureSettings, FeatureThread
@@ -234,12 +234,13 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
              pattern: str = "*", progress: bool = True, refine: bool | dict = False,
-             early: FeatureThread | None = None) -> LocalizeResult:
+             early: FeatureThread | None = None, correction: dict | None = None) -> LocalizeResult:
     """Predict the poses of a folder of images or a video and write the poses file ``out``.
 
     ``refine``: refine them against the map of the run's training views (a dict: ``refine``
     settings overriding the run's); needs ``intrinsics``. ``early``: features of the images begun
-    before (:func:`early_features`), taken where its settings are the run's.
+    before (:func:`early_features`), taken where its settings are the run's. ``correction``:
+    ``{"scale": S, "threshold": T}`` for an anchored run (``Run.set_correction``; None keeps the run's).
     """
     check_output_file(out, "--out")
     P = load_pipeline()
@@ -255,6 +256,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     sequential = video if sequential is None else sequential
     device = resolve_device(device)
     run = P.load_run(checkpoint, device, option="--checkpoint")
+    shrink = run.set_correction(**(correction or {}))
     run_dir = run.run_dir
     window = run.window_size if window is None else int(window)
     skip = run.skip if skip is None else int(skip)
@@ -314,7 +316,9 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     mode = "sequential" if sequential else "unordered"
     header = [f"transcamp localize: run {run_dir} (variant {run.variant}, step {run.step})",
               f"input {images} ({'video' if video else 'folder'}, every {every}), {len(frames)} frames, "
-              f"{mode} windows of {window} (skip {skip}); translation in the training data's units",
+              f"{mode} windows of {window} (skip {skip}); translation in the training data's units" +
+              (f"; learned correction: scale {shrink['correction_scale']:g}, threshold "
+               f"{shrink['correction_threshold']:g}" if shrink else ""),
               f"frames without a verified match in their window: {int(no_edge.sum())} "
               f"(listed as '# {NO_EDGES_PREFIX} NAME')" if graph is not None else
               f"variant {run.variant}: no view graph (every image regressed alone)"]
@@ -362,6 +366,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decoder", default="auto", choices=("auto", "pyav", "opencv"), help="video decoder")
     add_refine_arguments(parser, "refine the poses geometrically against a map of the run's training views (needs "
                                  "--intrinsics; writes OUT_raw.txt and OUT_refine.csv too)")
+    add_correction_arguments(parser)
     parser.add_argument("--cache", type=Path, default=None, help="keep features/matches here (default: temporary)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -371,7 +376,8 @@ def run(args: argparse.Namespace) -> int:
     early = early_features(args.checkpoint, args.images, args.every, args.glob)
     result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
                       args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
-                      refine=refine_request(args), early=early)
+                      refine=refine_request(args), early=early,
+                      correction={"scale": args.correction_scale, "threshold": args.correction_threshold})
     if result.refine is not None:
         print(f"transcamp localize: {load_pipeline().format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())

@@ -146,6 +146,26 @@ class Run:
     def uses_graph(self) -> bool:
         return needs_graph(self.variant)
 
+    def set_correction(self, scale: float | None = None, threshold: float | None = None) -> dict:
+        """Predict with another share of an anchored model's learned correction
+        (``model.correction_scale`` / ``correction_threshold``, docs/model.md, *Anchors*): both only
+        change prediction, so a trained run takes them without training again. Returns the
+        settings in force (also written into ``config``, which outputs record)."""
+        if scale is None and threshold is None:
+            return {}
+        if not getattr(self.model, "anchored", False):
+            raise TransCampError(f"--correction-scale / --correction-threshold: run {self.run_dir} has no anchors "
+                                 "(model.anchor: none): it has no start to shrink its correction towards")
+        scale = self.model.correction_scale if scale is None else float(scale)
+        threshold = self.model.correction_threshold if threshold is None else float(threshold)
+        if not 0.0 <= scale <= 1.0:
+            raise TransCampError(f"--correction-scale must be in [0, 1], got {scale}")
+        if not threshold >= 0.0:
+            raise TransCampError(f"--correction-threshold must be >= 0, got {threshold}")
+        self.model.correction_scale, self.model.correction_threshold = scale, threshold
+        self.config["model"].update(correction_scale=scale, correction_threshold=threshold)
+        return {"correction_scale": scale, "correction_threshold": threshold}
+
     def cache_dir(self, override: str | Path | None = None) -> Path:
         return Path(override) if override is not None else cache_root(self.config)
 

@@ -133,7 +133,19 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys, monkeypa
     here, there = (json.loads((o / cap / "posenet-seed0" / "bench.json").read_text()) for o in (out, two))
     assert here["translation_errors"] == there["translation_errors"] and here["names"] == there["names"]
     assert there["torch_threads"] == 1  # the worker imported torch itself, on --threads' count
-    assert json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())["config"]["model"]["anchor_geometry"]
+    first = json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())
+    assert first["config"]["model"]["anchor_geometry"]
+
+    # a prediction-only setting: the anchored run is evaluated again, not trained again; posenet is reused
+    posenet_mtime = (two / cap / "posenet-seed0" / "bench.json").stat().st_mtime_ns
+    assert main(["bench", "accuracy", "--data", str(data), "--out", str(two), "--captures", cap, "--variants",
+                 "transcamp,posenet", "--steps", "2", "--jobs", "1", "--cache", str(out / "cache"), *TINY,
+                 *anchored, "--set", "model.correction_scale=0.0"]) == 0
+    again = json.loads((two / cap / "transcamp-seed0" / "bench.json").read_text())
+    assert again["config"]["model"]["correction_scale"] == 0.0 and again["train_seconds"] == first["train_seconds"]
+    assert json.loads((two / cap / "transcamp-seed0" / "eval-test" / "metrics.json").read_text())["correction"] == {
+        "correction_scale": 0.0, "correction_threshold": 0.0}
+    assert (two / cap / "posenet-seed0" / "bench.json").stat().st_mtime_ns == posenet_mtime
 
 
 def test_a_refine_record_is_not_reused_ahead_of_a_forced_retraining(tmp_path):

@@ -13,7 +13,9 @@ deviation) and ``OUT/<capture>_cdf.png`` (all variants, errors of all seeds pool
 lives in ``OUT/<capture>/<variant>-seed<S>`` (``retrieval``: one run, it has no seed).
 
 Resumable: a run whose ``bench.json`` exists is reused when its config matches, an unfinished
-run resumes from its checkpoint; ``--force`` retrains. ``--validation`` benchmarks on the
+run resumes from its checkpoint; ``--force`` retrains. Settings that only change prediction
+(``refine``, ``model.correction_scale`` and ``correction_threshold``) evaluate a trained run
+again without training it. ``--validation`` benchmarks on the
 training frames only (every k-th training frame held out, the same k as the protocol), for
 choosing settings without looking at the test frames: the spec's validation rule becomes
 ``data.holdout_every`` (the test frames are left out), which works for every reader.
@@ -37,7 +39,7 @@ from transcamp.bench.captures import CaptureSpec, load_spec, packaged_names, tra
 from transcamp.bench.jobs import resolve_jobs, run_all
 from transcamp.bench.report import STATS, aggregate, write_markdown
 from transcamp.cliargs import default_shared_data
-from transcamp.config import VARIANTS, load_config, needs_graph
+from transcamp.config import SINGLE_IMAGE_VARIANTS, VARIANTS, load_config, needs_graph
 from transcamp.data import load_parts
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
@@ -59,6 +61,9 @@ FAILURE_RULE = ("a frame a method does not localize counts as an infinite error 
 IGNORED_KEYS = (("train", "device"), ("cache", "dir"), ("train", "threads"), ("graph", "workers"),
                 ("backbone", "runtime"), ("backbone", "threads"))
 IGNORED_SECTIONS = ("refine",)  # settings that do not change what training computes
+# prediction-only settings of an anchored model (docs/model.md, "Anchors"): a run trained with other
+# values is reused, and evaluated again with these
+PREDICTION_KEYS = (("model", "correction_scale"), ("model", "correction_threshold"))
 
 
 def _names(text: str, allowed, argument: str) -> list[str]:
@@ -103,11 +108,20 @@ def _capture_sets(sets: list[str], capture: str, names: list[str]) -> list[str]:
 
 def _plain(cfg: dict) -> dict:
     cfg = json.loads(json.dumps(cfg, sort_keys=True, default=str))
-    for section, key in IGNORED_KEYS:
+    for section, key in IGNORED_KEYS + PREDICTION_KEYS:
         cfg.get(section, {}).pop(key, None)
     for section in IGNORED_SECTIONS:
         cfg.pop(section, None)
     return cfg
+
+
+def _correction(cfg: dict) -> dict | None:
+    """``evaluate_run(correction=)`` of an anchored network's config (None for the other variants)."""
+    model = cfg["model"]
+    if model.get("anchor", "none") == "none" or model["variant"] in SINGLE_IMAGE_VARIANTS:
+        return None
+    return {"scale": float(model.get("correction_scale", 1.0)),
+            "threshold": float(model.get("correction_threshold", 0.0))}
 
 
 def _plain_refine(cfg: dict) -> dict:
@@ -156,7 +170,8 @@ def check_run_dir(cfg: dict, run_dir: Path, refine: bool) -> None:
 def _reusable(stored: dict, cfg: dict, thresholds, test_skip: int | None, refine: bool) -> bool:
     """Whether a stored record already scores the run as asked (test skip, refinement, recall levels)."""
     same_refine = not refine or _plain_refine(stored["config"]) == _plain_refine(cfg)
-    return stored.get("test_skip") == test_skip and same_refine and all(
+    same_prediction = _correction(stored["config"]) == _correction(cfg)
+    return stored.get("test_skip") == test_skip and same_refine and same_prediction and all(
         t.key in stored["summary"]["recall"] for t in thresholds)
 
 
@@ -207,7 +222,7 @@ def bench_run(
     start = time.perf_counter()
     ev = evaluate_run(run_dir, "test", out_dir=run_dir / ("eval-test-refine" if refine else "eval-test"), device=device,
                       thresholds=thresholds, refine=refine,
-                      progress=progress, skip=test_skip)
+                      progress=progress, skip=test_skip, correction=_correction(cfg))
     summary, names = ev.summary, ev.names
     te, re_deg = ev.translation_errors, ev.rotation_errors_deg
     eval_seconds = time.perf_counter() - start

@@ -16,11 +16,16 @@ grid it also prints, per run, where the correction helps: on the frames whose st
 
     python scripts/choose_correction.py runs/bench/val/roof/transcamp-seed0 ... \\
         [--scales 0,0.5,1] [--thresholds 0,0.05,0.1] [--skip 1]
+
+``--ray-sigmas 0,0.5,1,2`` scores the start alone instead, at each ``model.anchor_ray_sigma_deg``
+(the robust ray intersection; 0: least squares). The start does not depend on training, so any
+trained anchored run of the capture gives it; the seeds give the same figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 
 import numpy as np
 import torch
@@ -81,6 +86,23 @@ def where_it_helps(start: np.ndarray, network: np.ndarray) -> str:
     return text + f" (start -> network); the network is closer on {100 * np.mean(network < start):.0f} % of frames"
 
 
+def start_by_sigma(run_dir: str, split: str, sigmas: list[float], skip: int | None) -> None:
+    """Print the start alone's median and mean errors at each ray sigma (degrees)."""
+    run = load_run(run_dir)
+    if not getattr(run.model, "anchor_triangulate", 0):
+        raise TransCampError(f"{run_dir}: not a triangulating run (model.anchor_triangulate: 0)")
+    frames = load_run_dataset(run)[0].split(split)
+    q_gt, t_gt = np.stack([f.q for f in frames]), np.stack([f.t for f in frames])
+    run.model.correction_scale = 0.0
+    print(f"{run_dir}: {split}, {len(frames)} frames; the start alone")
+    print(f"{'sigma':>6}  median t / R (deg)  mean t / R (deg)")
+    for sigma in sigmas:
+        run.model.ray_sigma = math.radians(sigma)
+        q, t, _ = run.predict(frames, progress=False, skip=skip)
+        te, re = pose_errors(q, t, q_gt, t_gt)
+        print(f"{sigma:6.3g}  {np.median(te):9.3f} / {np.median(re):5.2f}  {te.mean():8.3f} / {re.mean():5.2f}")
+
+
 def _numbers(text: str, option: str, ap: argparse.ArgumentParser, upper: float | None) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
@@ -102,7 +124,18 @@ def main(argv=None) -> None:
     ap.add_argument("--margin", type=float, default=0.05, help="how much better than the start alone (a share "
                                                                  "of its relative sum) the pick must be")
     ap.add_argument("--thresholds", default="0", help="comma-separated thresholds τ >= 0 (normalised units)")
+    ap.add_argument("--ray-sigmas", default=None, help="comma-separated anchor_ray_sigma_deg values: score the start "
+                                                       "alone at each instead")
     args = ap.parse_args(argv)
+    if args.ray_sigmas is not None:
+        sigmas = _numbers(args.ray_sigmas, "--ray-sigmas", ap, None)
+        torch.set_num_threads(1)
+        try:
+            for r in args.runs:
+                start_by_sigma(r, args.split, sigmas, args.skip or None)
+        except TransCampError as e:
+            raise SystemExit(f"choose_correction.py: {e}") from None
+        return
     grid = settings_grid(_numbers(args.scales, "--scales", ap, 1.0),
                          _numbers(args.thresholds, "--thresholds", ap, None))
     torch.set_num_threads(1)

@@ -133,6 +133,10 @@ def test_choose_correction_script_scores_each_setting_and_picks_one(tmp_path_fac
         main([str(tiny_run(tmp_path_factory, synth_scene, "transcamp"))])
     with pytest.raises(SystemExit):
         main([str(run_dir), "--scales", "0,2"])
+    capsys.readouterr()
+    main([str(run_dir), "--ray-sigmas", "0,1"])   # the start alone at each robust-intersection scale
+    rows = capsys.readouterr().out.splitlines()
+    assert "the start alone" in rows[0] and [r.split()[0] for r in rows[-2:]] == ["0", "1"]
 
 
 def test_eval_and_localize_take_another_correction_without_training(tmp_path_factory, synth_scene, tmp_path,

@@ -244,6 +244,33 @@ def test_intersect_rays_is_the_least_squares_point_and_flags_ill_posed_rays():
     assert batched[0].shape == (2, 3) and batched[1].shape == (2,) and batched[2].tolist() == [True, True]
 
 
+
+def test_robust_ray_intersection_ignores_a_wrong_ray_and_one_behind():
+    """``sigma``: seven rays through a point (0.2 deg of noise) and one wrong ray. The least-squares
+    point is pulled off; the reweighted one lands within the noise. A ray that points away from the
+    point makes the plain solution give up (not ok); the robust one drops that ray. With clean rays
+    both agree."""
+    rng = np.random.default_rng(5)
+    centre = np.array([0.3, -0.2, 4.0])
+    origins = rng.normal(size=(8, 3))
+    u = centre - origins
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u = u + rng.normal(size=u.shape) * np.radians(0.2)
+    w = np.ones(8)
+    clean, _, _ = P.intersect_rays(origins, u, w, sigma=np.radians(1.0))
+    assert np.allclose(clean, P.intersect_rays(origins, u, w)[0], atol=0.02)
+    wrong = u.copy()
+    wrong[0] = np.array([1.0, 0.5, 1.0]) / 1.5                     # 40+ deg off
+    plain, _, ok_plain = P.intersect_rays(origins, wrong, w)
+    robust, _, ok = P.intersect_rays(origins, wrong, w, sigma=np.radians(1.0))
+    assert ok_plain and ok and np.linalg.norm(plain - centre) > 0.1 and np.linalg.norm(robust - centre) < 0.05
+    behind = u.copy()
+    behind[1] = -behind[1]
+    _, _, ok_plain = P.intersect_rays(origins, behind, w)
+    robust, _, ok = P.intersect_rays(origins, behind, w, sigma=np.radians(1.0))
+    assert not ok_plain and ok and np.linalg.norm(robust - centre) < 0.05
+
+
 def test_matrix_to_quat_numpy_and_torch_paths_agree():
     """Numpy input is computed in numpy (matching's per-pair path), torch in torch: the same quaternions."""
     rng = np.random.default_rng(3)

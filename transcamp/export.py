@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import warnings
 from pathlib import Path
 from typing import List, Tuple
@@ -36,6 +37,7 @@ from torch import nn
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
 from transcamp.model import build_backbone
+from transcamp.poses import quat_to_matrix
 from transcamp.preprocess import ImageNormalizer
 from transcamp.runs import load_run
 
@@ -111,9 +113,15 @@ def feed(inputs: List[torch.Tensor], net: "ExportedNetwork") -> List[torch.Tenso
 
 
 def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
-                   image_size: Tuple[int, int] | None = None, bank: int = 1, per_node: int = 1) -> List[torch.Tensor]:
+                   image_size: Tuple[int, int] | None = None, bank: int = 1, per_node: int = 1,
+                   bank_pose: torch.Tensor | None = None) -> List[torch.Tensor]:
     """A deterministic random batch: symmetric random edges, last window padded by two nodes; each
-    node's ``per_node`` anchors among ``bank`` training frames, with random two-view geometry."""
+    node's ``per_node`` anchors among ``bank`` training frames, with random two-view geometry.
+
+    ``bank_pose [bank, 7]`` (the anchors' poses): each node's directions then point from its
+    anchors to one random place near them, 0.3° apart, as real geometry does. Random directions
+    have no common point, and the robust ray intersection (``model.anchor_ray_sigma_deg``) is
+    chaotic on them, so that float rounding alone would tell the export from PyTorch."""
     g = torch.Generator().manual_seed(seed)
     sizes = [N] + [max(1, N - 2)] * (B - 1)
     node_mask = torch.zeros(B, N, dtype=torch.bool)
@@ -142,6 +150,13 @@ def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
     turn = 0.1 * torch.randn(B, N, per_node, 4, generator=g)
     q_rel = nn.functional.normalize(torch.tensor([1.0, 0, 0, 0]) + turn, dim=-1)
     direction = nn.functional.normalize(torch.randn(B, N, per_node, 3, generator=g), dim=-1)
+    if bank_pose is not None and bank_pose.shape[0] == bank:
+        centres = bank_pose[:, 4:].float()
+        spot = centres.mean(0) + centres.std(0, unbiased=False) * torch.randn(B, N, 1, 3, generator=g)
+        R = quat_to_matrix(bank_pose[anchor_index, :4].float())           # [B,N,k,3,3] camera-to-world
+        towards = (R.transpose(-1, -2) @ (spot - centres[anchor_index]).unsqueeze(-1)).squeeze(-1)
+        noise = torch.randn(B, N, per_node, 3, generator=g) * math.radians(0.3)
+        direction = nn.functional.normalize(nn.functional.normalize(towards, dim=-1) + noise, dim=-1)
     anchor_geom = torch.cat((q_rel, direction, torch.rand(B, N, per_node, 1, generator=g)), -1)
     return [x, node_mask, adj, edge_mask, rel_init, order, corr, corr_mask, anchor_index, anchor_geom]
 
@@ -420,7 +435,9 @@ def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int,
     fn = load_exported(path)
     worst = 0.0
     for k, (B, N) in enumerate(shapes):
+        bank_pose = getattr(net.model, "anchor_pose", None) if net.uses_anchors else None
         inputs = example_inputs(B, N, meta["feature_dim"], meta["corr_per_edge"], seed=k + 1, image_size=image_size,
+                                bank_pose=bank_pose,
                                 **{k_: v for k_, v in meta.get("anchors", {}).items() if k_ in ("bank", "per_node")})
         ref = reference_outputs(net, inputs)
         got = fn(*feed(inputs, net))
@@ -443,7 +460,9 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bo
     meta = _metadata(run, net, fmt, with_backbone)
     size = image_size if with_backbone else None
     N = max(2, run.window_size)
-    inputs = example_inputs(2, N, run.feature_dim, _corr_size(run), seed=0, image_size=size, **_anchor_shape(run))
+    bank_pose = run.model.anchor_pose.detach().cpu() if getattr(run.model, "anchored", False) else None
+    inputs = example_inputs(2, N, run.feature_dim, _corr_size(run), seed=0, image_size=size, bank_pose=bank_pose,
+                            **_anchor_shape(run))
     out = Path(out)
     if fmt == "torchscript":
         export_torchscript(net, inputs, out, meta)

@@ -229,8 +229,8 @@ def center_distance(t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
     return (t1 - t2).norm(dim=-1)
 
 
-def intersect_rays_tensor(origins: torch.Tensor, directions: torch.Tensor,
-                          weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def intersect_rays_tensor(origins: torch.Tensor, directions: torch.Tensor, weights: torch.Tensor,
+                          sigma: float = 0.0, iterations: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Least-squares point nearest to weighted rays ``origins [...,k,3] + s directions``.
 
     Returns ``(point [...,3], spread [...], ok [...])``. The point minimises
@@ -241,26 +241,50 @@ def intersect_rays_tensor(origins: torch.Tensor, directions: torch.Tensor,
     and their common axis (0 for parallel rays). ``ok``: total weight >= 2, ``spread > 1e-6``,
     and the point in front of every weighted ray (positive depth). Where not ok the point is the
     weighted mean of the origins. TorchScript-able; :func:`intersect_rays` takes numpy too.
+
+    ``sigma > 0`` (radians) makes it robust to wrong rays: ``iterations`` rounds of reweighting,
+    each ray's weight times the Cauchy factor ``1 / (1 + (a_j / sigma)^2)`` of its angular residual
+    ``a_j`` (the sine of the angle between the ray and the direction from its origin to the
+    point), and zero for a ray that points away from the point. The reweighted rays then decide
+    ``ok``, so one ray behind no longer throws the point away.
     """
     eps = 1e-12  # (a local: TorchScript does not read module constants)
     u = directions / (directions * directions).sum(-1, keepdim=True).sqrt().clamp_min(eps)
-    w = weights.to(origins.dtype)
+    w0 = weights.to(origins.dtype)
     eye = torch.eye(3, dtype=origins.dtype, device=origins.device)
-    proj = w[..., None, None] * (eye - u.unsqueeze(-1) * u.unsqueeze(-2))
+    perp = eye - u.unsqueeze(-1) * u.unsqueeze(-2)
+    w = w0
+    point, det, e2, total = _ray_solve(origins, perp, w, eps)
+    for _ in range(iterations if sigma > 0.0 else 0):
+        offset = point.unsqueeze(-2) - origins
+        depth = (offset * u).sum(-1)
+        residual = (perp @ offset.unsqueeze(-1)).squeeze(-1)
+        sine = (residual * residual).sum(-1).sqrt() / (offset * offset).sum(-1).sqrt().clamp_min(eps)
+        w = torch.where(depth > 0, w0 / (1.0 + (sine / sigma) ** 2), torch.zeros_like(w0))
+        # rescaled to the rays' own total: the point and the spread do not change, the 3x3 solve
+        # stays well scaled in float32 when every ray disagrees with the point
+        w = w * (w0.sum(-1, keepdim=True) / w.sum(-1, keepdim=True).clamp_min(eps))
+        point, det, e2, total = _ray_solve(origins, perp, w, eps)
+    spread = det / (e2 * total).clamp_min(eps)
+    depth = ((point.unsqueeze(-2) - origins) * u).sum(-1)
+    ok = (total >= 2.0) & (spread > 1e-6) & ((depth > 0) | (w <= 0)).all(-1)
+    mean = (w0.unsqueeze(-1) * origins).sum(-2) / w0.sum(-1).clamp_min(eps).unsqueeze(-1)
+    return torch.where(ok.unsqueeze(-1), point, mean), torch.where(ok, spread, torch.zeros_like(spread)), ok
+
+
+def _ray_solve(origins: torch.Tensor, perp: torch.Tensor, w: torch.Tensor,
+               eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The weighted least-squares point of :func:`intersect_rays_tensor`, ``det A``, ``e2(A)`` and the total weight."""
+    proj = w[..., None, None] * perp
     A = proj.sum(-3)
     b = (proj @ origins.unsqueeze(-1)).squeeze(-1).sum(-2)
     r0, r1, r2 = A[..., 0, :], A[..., 1, :], A[..., 2, :]
     adj = torch.stack((torch.cross(r1, r2, dim=-1), torch.cross(r2, r0, dim=-1), torch.cross(r0, r1, dim=-1)), -2)
     det = (r0 * adj[..., 0, :]).sum(-1)
     e2 = adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]
-    total = w.sum(-1)
-    spread = det / (e2 * total).clamp_min(eps)
     safe = torch.where(det.abs() > eps, det, torch.ones_like(det))
     point = (adj.transpose(-1, -2) @ b.unsqueeze(-1)).squeeze(-1) / safe.unsqueeze(-1)
-    depth = ((point.unsqueeze(-2) - origins) * u).sum(-1)
-    ok = (total >= 2.0) & (spread > 1e-6) & ((depth > 0) | (w <= 0)).all(-1)
-    mean = (w.unsqueeze(-1) * origins).sum(-2) / total.clamp_min(eps).unsqueeze(-1)
-    return torch.where(ok.unsqueeze(-1), point, mean), torch.where(ok, spread, torch.zeros_like(spread)), ok
+    return point, det, e2, w.sum(-1)
 
 
 intersect_rays = _numpy_compatible(intersect_rays_tensor)

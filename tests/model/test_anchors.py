@@ -293,7 +293,8 @@ def test_pair_geometry_reads_the_cached_two_view_pose(synth_scene, tmp_path):
 def test_triangulation_starts_the_centre_where_the_anchor_rays_meet():
     """``anchor_triangulate``: with the head's last layer at zero the centre is the point the rays
     from the anchors (each one's two-view direction turned by its rotation) meet at; a node whose
-    rays are parallel keeps each pass's anchor centre; training takes one pass, the first anchor."""
+    rays are parallel keeps each pass's anchor centre; training takes one pass, the first anchor;
+    with ``anchor_ray_sigma_deg`` a wrong ray does not move it."""
     model = anchored(bank=12, anchor_frame="camera", anchor_geometry=True, anchor_triangulate=3, anchor_votes=2)
     torch.nn.init.zeros_(model.abs_head.mlp[2].weight)
     torch.nn.init.zeros_(model.abs_head.mlp[2].bias)
@@ -323,3 +324,27 @@ def test_triangulation_starts_the_centre_where_the_anchor_rays_meet():
     for kw in ({"anchor_geometry": True, "anchor_triangulate": 1}, {"anchor_triangulate": 3}):
         with pytest.raises(TransCampError, match="anchor_triangulate"):
             ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", **kw)
+    # robust meeting point (anchor_ray_sigma_deg): the same on consistent rays; one wrong ray among
+    # four moves the least-squares start, not the robust one; scripted alike
+    robust = anchored(bank=12, anchor_frame="camera", anchor_geometry=True, anchor_triangulate=4, anchor_votes=1,
+                      anchor_ray_sigma_deg=1.0)
+    plain = anchored(bank=12, anchor_frame="camera", anchor_geometry=True, anchor_triangulate=4, anchor_votes=1)
+    for m in (robust, plain):
+        torch.nn.init.zeros_(m.abs_head.mlp[2].weight)
+        torch.nn.init.zeros_(m.abs_head.mlp[2].bias)
+    idx4 = torch.stack([torch.randperm(12, generator=g)[:4] for _ in range(8)]).reshape(2, 4, 4)
+    qa, ta = robust.anchor_pose[idx4, :4], robust.anchor_pose[idx4, 4:]
+    world = target.unsqueeze(-2) - ta
+    world[..., 0, :] = torch.tensor([0.3, 1.0, 0.2])                 # the first anchor's ray is wrong
+    direction = torch.nn.functional.normalize((quat_to_matrix(qa).transpose(-1, -2) @ world.unsqueeze(-1))
+                                              .squeeze(-1), dim=-1)
+    geom4 = torch.cat((torch.tensor([1.0, 0, 0, 0]).expand(2, 4, 4, 4), direction, torch.full((2, 4, 4, 1), 0.5)), -1)
+    feed4 = dict(batch, anchor_index=idx4, anchor_geom=geom4)
+    real = batch["node_mask"]
+    out_r, out_p = robust(feed4), plain(feed4)
+    err_r = (out_r["t"] - target).norm(dim=-1)[real]
+    err_p = (out_p["t"] - target).norm(dim=-1)[real]
+    assert err_r.median() < 0.05 < err_p.median()
+    assert torch.allclose(torch.jit.script(robust)(feed4)["t"], out_r["t"], atol=1e-6)
+    with pytest.raises(TransCampError, match="anchor_ray_sigma_deg"):
+        ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", anchor_ray_sigma_deg=-1.0)

@@ -34,6 +34,7 @@ model:
   anchor_geometry: true  # ... turned by the two-view rotation of the pair, with its direction as input
   anchor_votes: 5     # prediction: the mean over the 5 most similar training frames as anchors
   anchor_triangulate: 8  # the centre starts where the rays from the 8 most similar training frames meet
+  anchor_ray_sigma_deg: 1.0  # the rays meet robustly to wrong ones (docs/training.md, "Robust ray intersection")
   correction_scale: 0.0  # prediction: the start alone (docs/training.md, "Shrinking the correction")
 optim:
   name: adamw

@@ -67,6 +67,7 @@ class ModelConfig:
     anchor_frame: str = "camera"           # "camera" | "world": the frame of the regressed correction
     anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
     anchor_triangulate: int = 0            # >= 2: centre starts where the rays from the k nearest anchors meet
+    anchor_ray_sigma_deg: float = 0.0      # > 0: that meeting point robust to wrong rays (Cauchy scale, degrees)
     correction_scale: float = 1.0          # anchored prediction: p ⊕ s·Δ, the learned correction shrunk by s
     correction_threshold: float = 0.0      # anchored prediction: Δ soft-thresholded by the size of its shift
 
@@ -101,6 +102,9 @@ class ModelConfig:
         if not 0.0 <= self.correction_scale <= 1.0:
             raise TransCampError(f"model.correction_scale must be in [0, 1] (0: the anchors' start alone, 1: the "
                                  f"correction as trained), got {self.correction_scale}")
+        if not self.anchor_ray_sigma_deg >= 0.0:
+            raise TransCampError(f"model.anchor_ray_sigma_deg must be >= 0 (0: plain least squares), got "
+                                 f"{self.anchor_ray_sigma_deg}")
         if not self.correction_threshold >= 0.0:
             raise TransCampError(f"model.correction_threshold must be >= 0 (normalised translation units; 0: "
                                  f"off), got {self.correction_threshold}")
@@ -201,6 +205,7 @@ class TransCamP(nn.Module):
         self.correction_threshold = float(cfg.correction_threshold) if self.anchored else 0.0
         self.anchor_geometry = self.anchored and cfg.anchor_geometry
         self.anchor_triangulate = int(cfg.anchor_triangulate) if self.anchor_geometry else 0
+        self.ray_sigma = math.radians(float(cfg.anchor_ray_sigma_deg))
         anchor_in = ((cfg.input_dim if self.anchored else 0) + (4 if self.anchor_geometry else 0)
                      + (2 if self.anchor_triangulate else 0))
         self.node_in = None if posenet else nn.Linear(cfg.input_dim + anchor_in + 7, D)
@@ -266,16 +271,19 @@ class TransCamP(nn.Module):
 
         Each anchor with a verified two-view pose casts a ray from its centre along its direction to
         the node, turned into the world by its rotation; the rays' least-squares meeting point
-        (:func:`~transcamp.poses.intersect_rays_tensor`) is the node's starting centre where it is
-        well posed (else each pass keeps its anchor's centre). ``inputs``: whether it was, and the
+        (:func:`~transcamp.poses.intersect_rays_tensor`; robust to wrong rays with
+        ``anchor_ray_sigma_deg``) is the node's starting centre where it is well posed (else each
+        pass keeps its anchor's centre). ``inputs``: whether it was, and the
         square root of the rays' spread (about the sine of the angle between them).
         """
         pose = self.anchor_pose[idx].to(geom.dtype)
         direction = geom[..., 4:7]
         valid = (geom[..., 7] > 0) & ((direction * direction).sum(-1) > 0.25)
         rays = _quat_rotate(pose[..., :4], direction)
-        point, spread, ok = intersect_rays_tensor(pose[..., 4:], rays, valid.to(geom.dtype))
-        return point, torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt()), -1)
+        # in float64: the reweighted solve amplifies float32 rounding (an export would not match)
+        point, spread, ok = intersect_rays_tensor(pose[..., 4:].double(), rays.double(), valid.double(),
+                                                  self.ray_sigma)
+        return point.to(geom.dtype), torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt().to(geom.dtype)), -1)
 
     def _anchor_inputs(self, idx: torch.Tensor, geom: Optional[torch.Tensor], x: torch.Tensor, keep: torch.Tensor,
                        node_mask: torch.Tensor, centre: Optional[Tuple[torch.Tensor, torch.Tensor]]

@@ -18,7 +18,8 @@ config: fox
 # alone): chosen on the validation split, two seeds, against 0.25, 0.5, 0.75 and 1
 # (scripts/correction_scale.py; BENCHMARKS.md, "Session 13")
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0, model.correction_scale=0.0]
+            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0, model.correction_scale=0.0,
+            model.anchor_ray_sigma_deg=1.0]
 recall:
   translation: 0.25
   rotation_deg: 5.0

@@ -11,9 +11,10 @@ config: fox
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
 # dropout 0.1 in the MPNN, graph and temporal layers: chosen on the validation splits of fox, roof and bird against 0, 0.2
 # and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
-# the learned correction switched off at prediction (model.correction_scale 0: the anchors' start
-# alone): chosen on the validation split, two seeds, against 0.25, 0.5, 0.75 and 1
-# (scripts/correction_scale.py; BENCHMARKS.md, "Session 13")
+# the anchors' rays meet robustly (model.anchor_ray_sigma_deg 1): chosen on the validation splits of fox,
+# roof, bird and the synthetic walks against least squares and 0.5-10 deg; then the learned correction
+# switched off at prediction (model.correction_scale 0: the anchors' start alone), chosen on this capture's
+# validation split, two seeds, against 0.5 and 1 (scripts/choose_correction.py; BENCHMARKS.md, "Session 13")
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
             train.anchor_exclude=0, model.dropout=0.1, model.correction_scale=0.0,
             model.anchor_ray_sigma_deg=1.0]

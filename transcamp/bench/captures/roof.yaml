@@ -14,11 +14,12 @@ config: fox
 # and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
 # two-view geometry by the default LO-RANSAC at 1 px, not 2: chosen on the validation split against 2 px and
 # USAC_MAGSAC at 1 px (BENCHMARKS.md, "Session 12")
-# the learned correction switched off at prediction (model.correction_scale 0: the anchors' start
-# alone): chosen on the validation split, two seeds, against 0.25, 0.5, 0.75 and 1
-# (scripts/correction_scale.py; BENCHMARKS.md, "Session 13")
+# the anchors' rays meet robustly (model.anchor_ray_sigma_deg 1): chosen on the validation splits of fox,
+# roof, bird and the synthetic walks against least squares and 0.5-10 deg; then half the learned correction
+# at prediction (model.correction_scale 0.5), chosen on this capture's validation split, two seeds, against
+# 0 (the start alone) and 1 (scripts/choose_correction.py; BENCHMARKS.md, "Session 13")
 overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0, model.correction_scale=0.0,
+            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0, model.correction_scale=0.5,
             model.anchor_ray_sigma_deg=1.0]
 recall:
   translation: 0.25

@@ -154,8 +154,9 @@ class Run:
         if scale is None and threshold is None:
             return {}
         if not getattr(self.model, "anchored", False):
-            raise TransCampError(f"--correction-scale / --correction-threshold: run {self.run_dir} has no anchors "
-                                 "(model.anchor: none): it has no start to shrink its correction towards")
+            raise TransCampError(f"--correction-scale / --correction-threshold: run {self.run_dir} ({self.variant}) "
+                                 "has no anchors (model.anchor: none, or a variant without a graph): it has no "
+                                 "start to shrink its correction towards")
         scale = self.model.correction_scale if scale is None else float(scale)
         threshold = self.model.correction_threshold if threshold is None else float(threshold)
         if not 0.0 <= scale <= 1.0:

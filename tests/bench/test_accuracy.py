@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from transcamp.bench import accuracy as A
+from transcamp.bench import records as R
 from transcamp.bench.captures import FIELD_LEVELS, REFERENCE_SPREAD_M, load_spec, packaged_names
 from transcamp.cli import main
 from transcamp.errors import TransCampError
@@ -153,8 +154,8 @@ def test_a_refine_record_is_not_reused_ahead_of_a_forced_retraining(tmp_path):
     cfg = {"model": {"variant": "transcamp"}, "refine": {}}
     record = {"config": cfg, "test_skip": None, "summary": {"recall": {}}}
     (tmp_path / "bench-refine.json").write_text(json.dumps(record))
-    assert A.reused_record(cfg, tmp_path, (), "cpu", False, False, None, True) == record
-    assert A.reused_record(cfg, tmp_path, (), "cpu", True, False, None, True) is None
+    assert R.reused_record(cfg, tmp_path, (), "cpu", False, False, None, True) == record
+    assert R.reused_record(cfg, tmp_path, (), "cpu", True, False, None, True) is None
 
 
 def test_bad_arguments_are_clear_errors(capsys):

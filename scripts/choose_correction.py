@@ -51,21 +51,28 @@ def _shift_hook(store: list):
     return hook
 
 
+def _split(run_dir: str, split: str):
+    """``(run, frames, q_gt, t_gt)`` of a run's split."""
+    run = load_run(run_dir)
+    frames = load_run_dataset(run)[0].split(split)
+    return run, frames, np.stack([f.q for f in frames]), np.stack([f.t for f in frames])
+
+
+def _errors(run, frames, q_gt, t_gt, skip: int | None) -> tuple[np.ndarray, np.ndarray]:
+    q, t, _ = run.predict(frames, progress=False, skip=skip)
+    return pose_errors(q, t, q_gt, t_gt)
+
+
 def run_errors(run_dir: str, split: str, grid: list[tuple[float, float]], skip: int | None):
     """``([len(grid), 4]`` median and mean translation and rotation errors, ``|d_t|`` of every node) of one run."""
-    run = load_run(run_dir)
-    if not getattr(run.model, "anchored", False):
-        raise TransCampError(f"{run_dir}: not an anchored run (model.anchor: none)")
-    frames = load_run_dataset(run)[0].split(split)
-    q_gt, t_gt = np.stack([f.q for f in frames]), np.stack([f.t for f in frames])
+    run, frames, q_gt, t_gt = _split(run_dir, split)
     rows, shifts, per_frame = [], [], {}
     for k, (tau, s) in enumerate(grid):
-        run.model.correction_threshold, run.model.correction_scale = tau, s
+        run.set_correction(s, tau)   # (refuses a run without anchors)
         handle = run.model.abs_head.mlp.register_forward_hook(_shift_hook(shifts)) if k == 0 else None
-        q, t, _ = run.predict(frames, progress=False, skip=skip)
+        te, re = _errors(run, frames, q_gt, t_gt, skip)
         if handle is not None:
             handle.remove()
-        te, re = pose_errors(q, t, q_gt, t_gt)
         rows.append((np.median(te), np.median(re), te.mean(), re.mean()))
         per_frame[(tau, s)] = te
     print(f"{run_dir}: {split}, {len(frames)} frames")
@@ -88,18 +95,15 @@ def where_it_helps(start: np.ndarray, network: np.ndarray) -> str:
 
 def start_by_sigma(run_dir: str, split: str, sigmas: list[float], skip: int | None) -> None:
     """Print the start alone's median and mean errors at each ray sigma (degrees)."""
-    run = load_run(run_dir)
+    run, frames, q_gt, t_gt = _split(run_dir, split)
     if not getattr(run.model, "anchor_triangulate", 0):
         raise TransCampError(f"{run_dir}: not a triangulating run (model.anchor_triangulate: 0)")
-    frames = load_run_dataset(run)[0].split(split)
-    q_gt, t_gt = np.stack([f.q for f in frames]), np.stack([f.t for f in frames])
-    run.model.correction_scale = 0.0
+    run.set_correction(0.0)
     print(f"{run_dir}: {split}, {len(frames)} frames; the start alone")
     print(f"{'sigma':>6}  median t / R (deg)  mean t / R (deg)")
     for sigma in sigmas:
         run.model.ray_sigma = math.radians(sigma)
-        q, t, _ = run.predict(frames, progress=False, skip=skip)
-        te, re = pose_errors(q, t, q_gt, t_gt)
+        te, re = _errors(run, frames, q_gt, t_gt, skip)
         print(f"{sigma:6.3g}  {np.median(te):9.3f} / {np.median(re):5.2f}  {te.mean():8.3f} / {re.mean():5.2f}")
 
 
@@ -109,7 +113,8 @@ def _numbers(text: str, option: str, ap: argparse.ArgumentParser, upper: float |
     except ValueError:
         ap.error(f"{option}: expected comma-separated numbers, got {text!r}")
     if not values or any(not (v >= 0.0 and (upper is None or v <= upper)) for v in values):
-        ap.error(f"{option}: every value must be in [0, {upper if upper is not None else 'inf'}), got {text!r}")
+        ap.error(f"{option}: every value must be in {f'[0, {upper:g}]' if upper is not None else '[0, inf)'}, "
+                 f"got {text!r}")
     return values
 
 

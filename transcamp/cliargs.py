@@ -61,3 +61,8 @@ def add_correction_arguments(parser) -> None:
     parser.add_argument("--correction-threshold", type=float, default=None, metavar="T",
                         help="anchored runs: drop corrections whose shift is below T, shorten the rest by T "
                              "(normalised units; default: the run's model.correction_threshold)")
+
+
+def correction_request(args) -> dict:
+    """What ``--correction-scale`` / ``--correction-threshold`` ask for (``Run.set_correction``'s arguments)."""
+    return {"scale": args.correction_scale, "threshold": args.correction_threshold}

@@ -35,7 +35,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from transcamp.cliargs import add_correction_arguments, add_refine_arguments, refine_request
+from transcamp.cliargs import add_correction_arguments, add_refine_arguments, correction_request, refine_request
 from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
@@ -327,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
                           skip=args.skip, refine=refine_request(args),
-                          correction={"scale": args.correction_scale, "threshold": args.correction_threshold})
+                          correction=correction_request(args))
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 import yaml
 
-from transcamp.cliargs import add_correction_arguments, add_refine_arguments, refine_request
+from transcamp.cliargs import add_correction_arguments, add_refine_arguments, correction_request, refine_request
 from transcamp.config import needs_graph
 from transcamp.errors import TransCampError
 from transcamp.graph.features import FeatureSettings, FeatureThread
@@ -377,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
     result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
                       args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
                       refine=refine_request(args), early=early,
-                      correction={"scale": args.correction_scale, "threshold": args.correction_threshold})
+                      correction=correction_request(args))
     if result.refine is not None:
         print(f"transcamp localize: {load_pipeline().format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())

@@ -27,6 +27,7 @@ from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
 from transcamp.model.build import model_from_checkpoint
+from transcamp.model.network import check_correction
 from transcamp.predict import inference_windows, predict_frames
 from transcamp.preprocess import PoseNormalizer
 
@@ -159,10 +160,7 @@ class Run:
                                  "start to shrink its correction towards")
         scale = self.model.correction_scale if scale is None else float(scale)
         threshold = self.model.correction_threshold if threshold is None else float(threshold)
-        if not 0.0 <= scale <= 1.0:
-            raise TransCampError(f"--correction-scale must be in [0, 1], got {scale}")
-        if not threshold >= 0.0:
-            raise TransCampError(f"--correction-threshold must be >= 0, got {threshold}")
+        check_correction(scale, threshold, "--correction-scale", "--correction-threshold")
         self.model.correction_scale, self.model.correction_threshold = scale, threshold
         self.config["model"].update(correction_scale=scale, correction_threshold=threshold)
         return {"correction_scale": scale, "correction_threshold": threshold}

@@ -34,9 +34,9 @@ import torch
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
-from transcamp.graph.features import GLOBAL_SIZE, Keypoints, feature_arrays
+from transcamp.graph.features import FEATURE_KEYS, GLOBAL_SIZE, Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch
-from transcamp.graph.settings import FEATURE_KEYS, GraphSettings
+from transcamp.graph.settings import GraphSettings
 from transcamp.graph.viewgraph import FIELDS, ViewGraph, build_graph
 from transcamp.graph.workers import (
     PAIR_CHUNK,

@@ -22,6 +22,7 @@ from transcamp.errors import TransCampError
 from transcamp.io import read_gray
 
 METHODS = FEATURE_METHODS
+FEATURE_KEYS = ("features", "max_keypoints", "long_side")  # the settings that change a feature file
 GLOBAL_SIZE = 16  # side of the thumbnail behind the global descriptor
 
 
@@ -159,15 +160,14 @@ def feature_arrays(settings, image: str | Path, name: str) -> dict[str, np.ndarr
 
 @dataclass(frozen=True)
 class FeatureSettings:
-    """The settings that change a feature file (``GraphSettings``' ``FEATURE_KEYS``), without the rest."""
+    """The settings that change a feature file (:data:`FEATURE_KEYS`), without the rest of ``GraphSettings``."""
 
     features: str
     max_keypoints: int
     long_side: int | None
 
     def matches(self, settings) -> bool:
-        return (self.features, self.max_keypoints, self.long_side) == (
-            settings.features, settings.max_keypoints, settings.long_side)
+        return all(getattr(self, k) == getattr(settings, k) for k in FEATURE_KEYS)
 
 
 class FeatureThread:

@@ -9,11 +9,10 @@ from dataclasses import dataclass
 
 from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
-from transcamp.graph.features import METHODS
+from transcamp.graph.features import FEATURE_KEYS, METHODS
 from transcamp.graph.matching import RANSAC_METHODS
 
 CACHE_VERSION = 1  # in every hash: raise it when a file's content changes meaning
-FEATURE_KEYS = ("features", "max_keypoints", "long_side")  # the settings that change a feature file
 _DEFAULT = DEFAULTS["graph"]
 
 

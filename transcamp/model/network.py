@@ -99,15 +99,11 @@ class ModelConfig:
         if self.anchor_triangulate < 0 or self.anchor_triangulate == 1:
             raise TransCampError(f"model.anchor_triangulate must be 0 (off) or >= 2 anchors, got "
                                  f"{self.anchor_triangulate}")
-        if not 0.0 <= self.correction_scale <= 1.0:
-            raise TransCampError(f"model.correction_scale must be in [0, 1] (0: the anchors' start alone, 1: the "
-                                 f"correction as trained), got {self.correction_scale}")
+        check_correction(self.correction_scale, self.correction_threshold, "model.correction_scale",
+                         "model.correction_threshold")
         if not self.anchor_ray_sigma_deg >= 0.0:
             raise TransCampError(f"model.anchor_ray_sigma_deg must be >= 0 (0: plain least squares), got "
                                  f"{self.anchor_ray_sigma_deg}")
-        if not self.correction_threshold >= 0.0:
-            raise TransCampError(f"model.correction_threshold must be >= 0 (normalised translation units; 0: "
-                                 f"off), got {self.correction_threshold}")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -470,6 +466,16 @@ class TransCamP(nn.Module):
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)
         return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
+
+
+def check_correction(scale: float, threshold: float, scale_key: str, threshold_key: str) -> None:
+    """The ranges of ``correction_scale`` and ``correction_threshold``, the error naming the key
+    they came from (a config's, or ``eval``/``localize``'s option)."""
+    if not 0.0 <= scale <= 1.0:
+        raise TransCampError(f"{scale_key} must be in [0, 1] (0: the anchors' start alone, 1: the correction as "
+                             f"trained), got {scale}")
+    if not threshold >= 0.0:
+        raise TransCampError(f"{threshold_key} must be >= 0 (normalised translation units; 0: off), got {threshold}")
 
 
 def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:

@@ -2,7 +2,8 @@
 
 An anchored node starts from its pose part (the anchor's pose turned by the two-view rotation,
 its centre where the anchors' rays meet with ``model.anchor_triangulate``) and the pose head adds a
-learned correction ``d``. At prediction the model adds ``s · d · max(0, 1 − τ/|d_t|)``:
+learned correction ``d`` (with ``model.anchor_translation: regressed``, to the rotation only: the
+centre is regressed). At prediction the model adds ``s · d · max(0, 1 − τ/|d_t|)``:
 ``model.correction_scale`` s shrinks every correction alike, ``model.correction_threshold`` τ
 (normalised translation units) soft-thresholds it by the size of its shift, so that a node the
 network would move only a little keeps its start. This predicts the runs' split at every (τ, s)
@@ -74,20 +75,23 @@ def run_errors(run_dir: str, split: str, grid: list[tuple[float, float]], skip: 
         if handle is not None:
             handle.remove()
         rows.append((np.median(te), np.median(re), te.mean(), re.mean()))
-        per_frame[(tau, s)] = te
+        per_frame[(tau, s)] = re if run.model.regressed_translation else te
     print(f"{run_dir}: {split}, {len(frames)} frames")
     if (0.0, 0.0) in per_frame:
-        print("  " + where_it_helps(per_frame[(0.0, 0.0)], per_frame[(0.0, 1.0)]))
-    return np.asarray(rows), torch.cat(shifts).numpy()
+        unit = "R (deg)" if run.model.regressed_translation else "t"
+        print("  " + where_it_helps(per_frame[(0.0, 0.0)], per_frame[(0.0, 1.0)], unit))
+    return np.asarray(rows), torch.cat(shifts).numpy() if not run.model.regressed_translation else np.zeros(0)
 
 
-def where_it_helps(start: np.ndarray, network: np.ndarray) -> str:
-    """Mean translation error of the start and of the network as trained on the worst fifth of
-    the starts and on the rest, and on how many frames the network is closer."""
+def where_it_helps(start: np.ndarray, network: np.ndarray, unit: str = "t") -> str:
+    """Mean error (``unit``: translation, or rotation where the centre is regressed and only the
+    rotation is corrected) of the start and of the network as trained on the worst fifth of the
+    starts and on the rest, and on how many frames the network is closer."""
     order = np.argsort(start)
     k = max(1, len(start) // 5)
     worst, rest = order[-k:], order[:-k]
-    text = f"worst fifth of the starts ({k} frames): mean t {start[worst].mean():.3f} -> {network[worst].mean():.3f}"
+    text = (f"worst fifth of the starts ({k} frames): mean {unit} {start[worst].mean():.3f} -> "
+            f"{network[worst].mean():.3f}")
     if len(rest):
         text += f"; the rest: {start[rest].mean():.3f} -> {network[rest].mean():.3f}"
     return text + f" (start -> network); the network is closer on {100 * np.mean(network < start):.0f} % of frames"
@@ -156,13 +160,15 @@ def main(argv=None) -> None:
     if (0.0, 0.0) in grid:
         start = grid.index((0.0, 0.0))
         best = best if score[best] < score[start] * (1.0 - args.margin) else start
-    qs = np.quantile(shifts, [0.25, 0.5, 0.75, 0.9])
-    print(f"|d_t| of the nodes (normalised units): quartiles {qs[0]:.3g} {qs[1]:.3g} {qs[2]:.3g}, 90% {qs[3]:.3g}")
+    if len(shifts):   # (none where the centre is regressed: d_t is then no shift)
+        qs = np.quantile(shifts, [0.25, 0.5, 0.75, 0.9])
+        print(f"|d_t| of the nodes (normalised units): quartiles {qs[0]:.3g} {qs[1]:.3g} {qs[2]:.3g}, "
+              f"90% {qs[3]:.3g}")
     print(f"{'tau':>6} {'scale':>6}  median t / R (deg)  mean t / R (deg)  relative sum of medians   "
           f"(t in data units, {len(args.runs)} runs)")
     for i, (tau, s) in enumerate(grid):
         mark = "  <- chosen" if i == best else ""
-        print(f"{tau:6.3g} {s:6.2f}  {med[i, 0]:9.3f} / {med[i, 1]:5.2f}  {med[i, 2]:8.3f} / {med[i, 3]:5.2f}  "
+        print(f"{tau:6.3g} {s:6.2f}  {med[i, 0]:9.3f} / {med[i, 1]:5.3f}  {med[i, 2]:8.3f} / {med[i, 3]:5.3f}  "
               f"{score[i]:24.3f}{mark}")
 
 

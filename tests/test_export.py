@@ -74,23 +74,25 @@ def test_export_matches_pytorch(run_dir, tmp_path, fmt, capsys):
 
 @pytest.mark.parametrize("geometry", [False, True])
 def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, capsys, geometry):
-    """Anchors without geometry: the bank is inside and the exported network retrieves them itself.
-    With geometry and triangulation (synth.yaml's default) the anchors and their geometry are two
-    more inputs, and the file names the training frames the indices point to; its correction is
-    shrunk (model.correction_scale 0.5) and its rays meet robustly (anchor_ray_sigma_deg 1), and
-    the export agrees with the model."""
+    """Anchors without geometry: the bank is inside and the exported network retrieves them itself
+    (and regresses the centre, model.anchor_translation regressed). With geometry and triangulation
+    (synth.yaml's default) the anchors and their geometry are two more inputs, and the file names
+    the training frames the indices point to; its correction is shrunk (model.correction_scale
+    0.5) and its rays meet robustly (anchor_ray_sigma_deg 1), and the export agrees with the model."""
     per_node = 3 if geometry else 2
     run = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval", "train.anchor_exclude=1",
                    "model.anchor_votes=2", f"model.anchor_geometry={str(geometry).lower()}",
                    f"model.anchor_triangulate={3 if geometry else 0}",
                    f"model.correction_scale={0.5 if geometry else 1.0}",
-                   f"model.anchor_ray_sigma_deg={1.0 if geometry else 0.0}", label=f"anchored-{geometry}")
+                   f"model.anchor_ray_sigma_deg={1.0 if geometry else 0.0}",
+                   f"model.anchor_translation={'start' if geometry else 'regressed'}", label=f"anchored-{geometry}")
     out = tmp_path / "anchored.onnx"
     assert cli.main(["export", "--run", str(run), "--format", "onnx", "--out", str(out)]) == 0
     capsys.readouterr()
     fn = load_exported(out)
     loaded = load_run(run)
     assert loaded.model.correction_scale == (0.5 if geometry else 1.0)   # the shrunk correction is exported
+    assert loaded.model.regressed_translation == (not geometry)
     net = build_exportable(loaded)
     other = example_inputs(2, 5, loaded.feature_dim, 32, seed=3, bank=int(loaded.model.anchor_feat.shape[0]),
                            bank_pose=loaded.model.anchor_pose,

@@ -150,6 +150,41 @@ def test_correction_is_shrunk_at_prediction_only(frame):
         ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", correction_threshold=-1.0)
 
 
+@pytest.mark.parametrize("frame", ["camera", "world"])
+def test_regressed_centre_keeps_the_anchor_rotation_only(frame):
+    """``model.anchor_translation=regressed``: a constant head output (dq, t) gives the anchor's
+    rotation corrected by dq and the centre t itself, whatever the anchor's centre; the scale
+    shrinks the rotation's correction only, and a threshold on the start's shift is refused."""
+    model = anchored(anchor_frame=frame, anchor_translation="regressed")
+    last = model.abs_head.mlp[2]
+    torch.nn.init.zeros_(last.weight)
+    dq = torch.tensor([0.0, 0.05, -0.02, 0.1])
+    t = torch.tensor([0.3, -0.2, 0.5])
+    with torch.no_grad():
+        last.bias.copy_(torch.cat((dq, t)))
+    batch = random_batch(sizes=(4, 2), seed=6)
+    mask = batch["node_mask"]
+    out = model(batch)
+    assert torch.allclose(out["t"][mask], t.expand(int(mask.sum()), 3), atol=1e-6)
+    start = anchored(anchor_frame=frame)   # the same weights, the centre a correction of the start
+    start.load_state_dict(model.state_dict())
+    assert torch.allclose(start(batch)["q"][mask], out["q"][mask], atol=1e-6)
+    assert not torch.allclose(start(batch)["t"][mask], out["t"][mask], atol=1e-2)
+    model.correction_scale = 0.0
+    alone = model(batch)
+    assert torch.allclose(alone["t"][mask], out["t"][mask], atol=1e-6)
+    idx = model.nearest_anchors(batch["features"])[..., 0]
+    assert torch.allclose(alone["q"][mask], model.anchor_pose[idx, :4][mask], atol=1e-6)
+    model.train()
+    (model(batch)["t"].square().sum()).backward()
+    assert last.weight.grad is not None and last.weight.grad[4:].abs().sum() > 0
+    with pytest.raises(TransCampError, match="anchor_translation"):
+        ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", anchor_translation="anchor")
+    with pytest.raises(TransCampError, match="correction_threshold needs"):
+        ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", anchor_translation="regressed",
+                    correction_threshold=0.1)
+
+
 def test_votes_average_the_passes_of_the_nearest_anchors():
     model = anchored(bank=10)
     batch = random_batch(sizes=(5, 3), seed=7)

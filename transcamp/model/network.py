@@ -68,6 +68,7 @@ class ModelConfig:
     anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
     anchor_triangulate: int = 0            # >= 2: centre starts where the rays from the k nearest anchors meet
     anchor_ray_sigma_deg: float = 0.0      # > 0: that meeting point robust to wrong rays (Cauchy scale, degrees)
+    anchor_translation: str = "start"      # "start" | "regressed": the centre corrects the start, or is regressed
     correction_scale: float = 1.0          # anchored prediction: p ⊕ s·Δ, the learned correction shrunk by s
     correction_threshold: float = 0.0      # anchored prediction: Δ soft-thresholded by the size of its shift
 
@@ -104,6 +105,11 @@ class ModelConfig:
         if not self.anchor_ray_sigma_deg >= 0.0:
             raise TransCampError(f"model.anchor_ray_sigma_deg must be >= 0 (0: plain least squares), got "
                                  f"{self.anchor_ray_sigma_deg}")
+        if self.anchor_translation not in ("start", "regressed"):
+            raise TransCampError(f"unknown anchor_translation {self.anchor_translation!r}: use start or regressed")
+        if self.anchor_translation == "regressed" and self.correction_threshold > 0.0:
+            raise TransCampError("model.correction_threshold needs model.anchor_translation: start (it thresholds the "
+                                 "size of the start's shift; a regressed centre has no start)")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -166,6 +172,9 @@ class TransCamP(nn.Module):
     each give one pass and the passes are averaged; in training only the first is the anchor.
     ``cfg.anchor_triangulate``: the centre starts where the rays from the first
     ``anchor_triangulate`` anchors meet (their two-view directions; :meth:`_triangulated`).
+    ``cfg.anchor_translation="regressed"``: only the rotation starts at the anchor's; the centre
+    is regressed as a plain model regresses it, the anchor's centre one of its inputs (where the
+    rays are nearly parallel, as along a road, the meeting point is ill-posed).
 
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
@@ -199,6 +208,7 @@ class TransCamP(nn.Module):
         self.camera_correction = self.anchored and cfg.anchor_frame == "camera"
         self.correction_scale = float(cfg.correction_scale) if self.anchored else 1.0
         self.correction_threshold = float(cfg.correction_threshold) if self.anchored else 0.0
+        self.regressed_translation = self.anchored and cfg.anchor_translation == "regressed"
         self.anchor_geometry = self.anchored and cfg.anchor_geometry
         self.anchor_triangulate = int(cfg.anchor_triangulate) if self.anchor_geometry else 0
         self.ray_sigma = math.radians(float(cfg.anchor_ray_sigma_deg))
@@ -324,6 +334,8 @@ class TransCamP(nn.Module):
         if self.training:
             return d
         gate = torch.full_like(d[..., :1], self.correction_scale)
+        if self.regressed_translation:  # only the rotation is a correction; the centre is the regression itself
+            return torch.cat((d[..., :4] * gate, d[..., 4:]), -1)
         if self.correction_threshold > 0.0:
             shift = torch.linalg.vector_norm(d[..., 4:], dim=-1, keepdim=True).clamp_min(1e-12)
             gate = gate * (1.0 - self.correction_threshold / shift).clamp_min(0.0)
@@ -462,6 +474,8 @@ class TransCamP(nn.Module):
             q, t = self._camera_correction(d, p)
         else:
             q, t = self.abs_head.compose(p, d)
+        if self.regressed_translation:
+            t = d[..., 4:]
         q = torch.where(node_mask.unsqueeze(-1), q, p[..., :4])
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)

@@ -5,6 +5,15 @@ format: kitti
 root: kitti_seq1
 split: {every: 5}
 config: kitti
+# anchors for the rotation only (model.anchor_translation regressed: the centre is regressed as the plain
+# network regresses it, the anchor's centre one of its inputs; along a straight road the anchors' rays are
+# nearly parallel, so their meeting point is ill posed), each start turned by its two-view rotation and
+# averaged over the 5 most similar training frames, and the learned rotation correction switched off at
+# prediction (model.correction_scale 0). Chosen on this capture's validation split, two seeds, against the
+# plain network, anchored centres with and without triangulation, triangulation as an input, half-resolution
+# SIFT, and scales 0.25-1 (scripts/choose_correction.py; BENCHMARKS.md, "Session 14")
+overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, train.anchor_exclude=0,
+            model.anchor_translation=regressed, model.correction_scale=0.0]
 recall:
   translation: 1.0
   rotation_deg: 2.0

@@ -13,6 +13,7 @@ import sys
 
 from transcamp import __version__
 from transcamp.errors import TransCampError
+from transcamp.hardware import keep_freed_memory
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     name = argv[0]
     module_name, help_text = COMMANDS[name]
+    keep_freed_memory()
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"transcamp {name}", description=help_text)
     module.configure_parser(parser)

@@ -1,19 +1,19 @@
 """The machine a command runs on: which torch device to use, and the report benchmarks write.
 
-torch is imported where a function needs it, so that a process that only counts cores or forks
-workers (``bench.jobs``' spawned workers, before their run) does not pay its import (4-5 s here).
+torch and OpenCV are imported where a function needs them, so that a process that only counts
+cores or forks workers (``bench.jobs``' spawned workers, before their run) does not pay their
+import (torch: 4-5 s here), and the CLI sets the allocator (:func:`keep_freed_memory`) for free.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import os
 import platform
 from pathlib import Path
 from typing import TYPE_CHECKING
-
-import cv2
 
 from transcamp.errors import TransCampError
 
@@ -49,6 +49,8 @@ def fork_guard():
     with OpenCV single-threaded (restored after); garbage (e.g. a dropped runtime session) is
     collected first, and what is left is frozen so that no child's collector frees it.
     """
+    import cv2
+
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     gc.collect()
@@ -81,6 +83,37 @@ def single_threaded_children():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+MALLOC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")  # glibc's own settings win over ours
+MMAP_THRESHOLD = 32 << 20   # glibc's largest: buffers up to 32 MB come from the heap, not from mmap
+TRIM_THRESHOLD = 256 << 20  # free heap kept for reuse before it is returned to the system
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc reuse the large buffers that SIFT, matching and the backbone free, instead of
+    returning each to the system and faulting its pages in again on the next image or pair.
+
+    By default glibc maps a buffer above its (adaptive) threshold afresh and trims the heap above
+    twice that, so every image's pyramid and every pair's distance matrix costs page faults:
+    `transcamp localize` on 51 KITTI frames spent 4.4-5.4 s of system time, 2.0-2.5 s with this
+    (docs/usage.md, "Localize, session 14"). Called once by the CLI: forked workers inherit the
+    setting, and spawned ones (``bench --jobs``, the demo's PoseNet) read it from the two glibc
+    variables, which it sets. False, doing nothing, off glibc or when ``MALLOC_MMAP_THRESHOLD_``
+    or ``MALLOC_TRIM_THRESHOLD_`` is already set (the user's choice).
+    """
+    if any(k in os.environ for k in MALLOC_ENV) or platform.system() != "Linux":
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3   # <malloc.h>
+    if not (mallopt(m_mmap_threshold, MMAP_THRESHOLD) and mallopt(m_trim_threshold, TRIM_THRESHOLD)):
+        return False
+    os.environ.update(dict(zip(MALLOC_ENV, (str(MMAP_THRESHOLD), str(TRIM_THRESHOLD)))))  # spawned children
+    return True
 
 
 def usable_cores() -> int:
@@ -121,6 +154,7 @@ def cpu_model() -> str:
 
 def machine_report() -> dict:
     """CPU model, usable cores, threads, GPU, library versions and the load when the report is made."""
+    import cv2
     import torch
 
     usable = usable_cores()

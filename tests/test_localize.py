@@ -144,7 +144,8 @@ def test_eval_and_localize_take_another_correction_without_training(tmp_path_fac
     """``--correction-scale`` / ``--correction-threshold``: eval predicts with the run's correction
     scaled (1: the network as trained, unlike the run's own 0, whose poses are those of the model
     with its scale at 0), records it, and localize says so in its header; a run without anchors
-    and a scale outside [0, 1] are refused by name."""
+    and a scale outside [0, 1] are refused by name, and so is a threshold where the centre is
+    regressed (it has no start to threshold)."""
     import json
 
     run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
@@ -172,6 +173,10 @@ def test_eval_and_localize_take_another_correction_without_training(tmp_path_fac
     plain = tiny_run(tmp_path_factory, synth_scene, "transcamp")
     assert cli.main(["eval", "--run", str(plain), "--quiet", "--correction-scale", "0"]) == 2
     assert "has no anchors" in capsys.readouterr().err
+    run.model.regressed_translation = True   # as model.anchor_translation: regressed builds it
+    with pytest.raises(TransCampError, match="regresses its centre"):
+        run.set_correction(threshold=0.1)
+    assert run.set_correction(scale=0.5) == {"correction_scale": 0.5, "correction_threshold": 0.0}
 
 
 def test_folder_without_intrinsics(run_dir, query_folder, tmp_path):

@@ -162,6 +162,12 @@ def needs_graph(variant: str) -> bool:
     return variant not in SINGLE_IMAGE_VARIANTS
 
 
+def uses_anchors(anchor: str, variant: str) -> bool:
+    """Whether a network starts its poses from anchors: ``model.anchor`` set and a variant that
+    reads view graphs (PoseNet regresses each image alone, so a config's anchors do not apply)."""
+    return anchor != "none" and needs_graph(variant)
+
+
 def window_size(cfg: dict) -> int:
     """Frames per window at test time: ``graph.window``, 1 for single-image variants."""
     return 1 if not needs_graph(cfg["model"]["variant"]) else int(cfg["graph"]["window"])

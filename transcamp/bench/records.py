@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from transcamp.bench.report import STATS
-from transcamp.config import SINGLE_IMAGE_VARIANTS, load_config
+from transcamp.config import load_config, uses_anchors
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
 from transcamp.io import write_atomic_json
@@ -45,7 +45,7 @@ def _plain(cfg: dict) -> dict:
 def _correction(cfg: dict) -> dict | None:
     """``evaluate_run(correction=)`` of an anchored network's config (None for the other variants)."""
     model = cfg["model"]
-    if model.get("anchor", "none") == "none" or model["variant"] in SINGLE_IMAGE_VARIANTS:
+    if not uses_anchors(model.get("anchor", "none"), model["variant"]):
         return None
     return {"scale": float(model.get("correction_scale", 1.0)),
             "threshold": float(model.get("correction_threshold", 0.0))}

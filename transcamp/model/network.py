@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import NETWORK_VARIANTS
+from ..config import NETWORK_VARIANTS, uses_anchors
 from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
@@ -88,7 +88,7 @@ class ModelConfig:
             raise TransCampError(f"unknown input_norm {self.input_norm!r}: use none or l2")
         if self.anchor not in ("none", "retrieval"):
             raise TransCampError(f"unknown anchor {self.anchor!r}: use none or retrieval")
-        if self.anchor != "none" and self.variant != "posenet" and self.backbone != "none":
+        if uses_anchors(self.anchor, self.variant) and self.backbone != "none":
             raise TransCampError("model.anchor needs cached features (backbone.freeze: all): the anchor bank "
                                  "holds the training frames' cached descriptors; set model.anchor=none")
         if self.anchor_frame not in ("world", "camera"):
@@ -203,7 +203,7 @@ class TransCamP(nn.Module):
         posenet = self.is_posenet
         self.encoder = (nn.Sequential(nn.Linear(cfg.input_dim, D), nn.ReLU(), nn.Linear(D, D), nn.ReLU())
                         if posenet else None)
-        self.anchored = cfg.anchor != "none" and cfg.variant != "posenet"  # PoseNet regresses each image alone
+        self.anchored = uses_anchors(cfg.anchor, cfg.variant)
         self.anchor_votes = int(cfg.anchor_votes)
         self.camera_correction = self.anchored and cfg.anchor_frame == "camera"
         self.correction_scale = float(cfg.correction_scale) if self.anchored else 1.0

@@ -70,7 +70,8 @@ def run_errors(run_dir: str, split: str, grid: list[tuple[float, float]], skip: 
     rows, shifts, per_frame = [], [], {}
     for k, (tau, s) in enumerate(grid):
         run.set_correction(s, tau)   # (refuses a run without anchors)
-        handle = run.model.abs_head.mlp.register_forward_hook(_shift_hook(shifts)) if k == 0 else None
+        measure = k == 0 and not run.model.regressed_translation   # (a regressed centre's d_t is no shift)
+        handle = run.model.abs_head.mlp.register_forward_hook(_shift_hook(shifts)) if measure else None
         te, re = _errors(run, frames, q_gt, t_gt, skip)
         if handle is not None:
             handle.remove()
@@ -80,7 +81,7 @@ def run_errors(run_dir: str, split: str, grid: list[tuple[float, float]], skip: 
     if (0.0, 0.0) in per_frame:
         unit = "R (deg)" if run.model.regressed_translation else "t"
         print("  " + where_it_helps(per_frame[(0.0, 0.0)], per_frame[(0.0, 1.0)], unit))
-    return np.asarray(rows), torch.cat(shifts).numpy() if not run.model.regressed_translation else np.zeros(0)
+    return np.asarray(rows), torch.cat(shifts).numpy() if shifts else np.zeros(0)
 
 
 def where_it_helps(start: np.ndarray, network: np.ndarray, unit: str = "t") -> str:
@@ -160,7 +161,7 @@ def main(argv=None) -> None:
     if (0.0, 0.0) in grid:
         start = grid.index((0.0, 0.0))
         best = best if score[best] < score[start] * (1.0 - args.margin) else start
-    if len(shifts):   # (none where the centre is regressed: d_t is then no shift)
+    if len(shifts):   # (none where the centre is regressed)
         qs = np.quantile(shifts, [0.25, 0.5, 0.75, 0.9])
         print(f"|d_t| of the nodes (normalised units): quartiles {qs[0]:.3g} {qs[1]:.3g} {qs[2]:.3g}, "
               f"90% {qs[3]:.3g}")

@@ -160,10 +160,8 @@ class Run:
                                  "start to shrink its correction towards")
         scale = self.model.correction_scale if scale is None else float(scale)
         threshold = self.model.correction_threshold if threshold is None else float(threshold)
-        check_correction(scale, threshold, "--correction-scale", "--correction-threshold")
-        if threshold > 0.0 and self.model.regressed_translation:
-            raise TransCampError(f"--correction-threshold: run {self.run_dir} regresses its centre "
-                                 "(model.anchor_translation: regressed): there is no start's shift to threshold")
+        check_correction(scale, threshold, "--correction-scale", "--correction-threshold",
+                         regressed=self.model.regressed_translation)
         self.model.correction_scale, self.model.correction_threshold = scale, threshold
         self.config["model"].update(correction_scale=scale, correction_threshold=threshold)
         return {"correction_scale": scale, "correction_threshold": threshold}

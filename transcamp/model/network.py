@@ -101,15 +101,12 @@ class ModelConfig:
             raise TransCampError(f"model.anchor_triangulate must be 0 (off) or >= 2 anchors, got "
                                  f"{self.anchor_triangulate}")
         check_correction(self.correction_scale, self.correction_threshold, "model.correction_scale",
-                         "model.correction_threshold")
+                         "model.correction_threshold", regressed=self.anchor_translation == "regressed")
         if not self.anchor_ray_sigma_deg >= 0.0:
             raise TransCampError(f"model.anchor_ray_sigma_deg must be >= 0 (0: plain least squares), got "
                                  f"{self.anchor_ray_sigma_deg}")
         if self.anchor_translation not in ("start", "regressed"):
             raise TransCampError(f"unknown anchor_translation {self.anchor_translation!r}: use start or regressed")
-        if self.anchor_translation == "regressed" and self.correction_threshold > 0.0:
-            raise TransCampError("model.correction_threshold needs model.anchor_translation: start (it thresholds the "
-                                 "size of the start's shift; a regressed centre has no start)")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -482,14 +479,19 @@ class TransCamP(nn.Module):
         return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
 
 
-def check_correction(scale: float, threshold: float, scale_key: str, threshold_key: str) -> None:
+def check_correction(scale: float, threshold: float, scale_key: str, threshold_key: str,
+                     regressed: bool = False) -> None:
     """The ranges of ``correction_scale`` and ``correction_threshold``, the error naming the key
-    they came from (a config's, or ``eval``/``localize``'s option)."""
+    they came from (a config's, or ``eval``/``localize``'s option); ``regressed``: the model
+    regresses its centre (``anchor_translation: regressed``), so a threshold has nothing to act on."""
     if not 0.0 <= scale <= 1.0:
         raise TransCampError(f"{scale_key} must be in [0, 1] (0: the anchors' start alone, 1: the correction as "
                              f"trained), got {scale}")
     if not threshold >= 0.0:
         raise TransCampError(f"{threshold_key} must be >= 0 (normalised translation units; 0: off), got {threshold}")
+    if regressed and threshold > 0.0:
+        raise TransCampError(f"{threshold_key} needs model.anchor_translation: start (it thresholds the size of the "
+                             "start's shift; a model that regresses its centre has no start)")
 
 
 def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:

@@ -31,6 +31,19 @@ def _one_torch_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _network_exports(tmp_path_factory):
+    """Network exports that `transcamp localize` caches (transcamp.exported) go to a folder of the
+    session, not the user's cache: every tiny run of the suite is new."""
+    import transcamp.exported
+
+    folder = tmp_path_factory.mktemp("networks")
+    before = transcamp.exported.networks_dir
+    transcamp.exported.networks_dir = lambda: folder
+    yield folder
+    transcamp.exported.networks_dir = before
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """Root of the real captures (fox, kitti_seq1, 7scenes_sample, poses_only)."""

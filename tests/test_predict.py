@@ -113,7 +113,7 @@ def test_embedding_cache_is_reused_and_resumable(synth_scene, tmp_path):
     again = compute_embeddings(frames, tmp_path, "fake", "w", 64, batch_size=4, encoder=enc, progress=False)
     assert torch.equal(first, again) and enc.images == 10
     folder = tmp_path / "embeddings" / cache_key("fake", "w", 64)
-    shards = sorted(folder.glob("shard-*.pt"))
+    shards = sorted(folder.glob("shard-*.npz"))
     assert len(shards) == 3
     shards[1].write_bytes(b"cut short by a kill")
     assert len(FeatureStore(folder).missing([f.name for f in frames])) == 4

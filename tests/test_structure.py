@@ -87,11 +87,17 @@ def test_import_graph_is_acyclic():
     assert find_cycle(edges) is None, f"import cycle: {' -> '.join(find_cycle(edges))}"
 
 
-# the one exception: `transcamp localize` describes its images in a thread while the modules that
-# import torch load (3-4 s), so those load inside localize.load_pipeline (docs/usage.md, "Speed")
-DEFERRED = {"transcamp.localize": {"transcamp.data", "transcamp.datasets", "transcamp.graph.cache",
-                                   "transcamp.graph.prepare", "transcamp.posefile", "transcamp.predict",
-                                   "transcamp.refine", "transcamp.refine.runs", "transcamp.runs"}}
+# the exceptions: `transcamp localize` describes its images in a thread while the modules that
+# import torch load (3-4 s), so those load inside localize.load_pipeline (docs/usage.md, "Speed"),
+# and the modules on its torch-free path (an exported network, transcamp.exported) load the
+# PyTorch modules they need only where the PyTorch path runs
+DEFERRED = {"transcamp.localize": {"transcamp.datasets", "transcamp.embeddings", "transcamp.export",
+                                   "transcamp.exported", "transcamp.graph.cache", "transcamp.graph.prepare",
+                                   "transcamp.posefile", "transcamp.predict", "transcamp.refine",
+                                   "transcamp.refine.runs", "transcamp.runs"},
+            "transcamp.embeddings": {"transcamp.model.backbones"},
+            "transcamp.model.runtime": {"transcamp.model.backbones"},
+            "transcamp.refine.pipeline": {"transcamp.model.retrieval"}}
 
 
 def test_package_imports_are_at_module_top():

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transcamp.batch import NO_GEOMETRY
 from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache
@@ -40,8 +41,6 @@ from transcamp.windows import sequence_groups
 GEOMETRY_DIM = 8
 """Per (anchor, node) pair: the node's rotation relative to the anchor (quaternion, w first), the
 unit direction from the anchor to the node in the anchor's camera frame, and the score m."""
-
-NO_GEOMETRY = np.array([1, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
 
 
 def anchor_candidates(frames: Sequence, descriptors, topk: int, exclude: int) -> np.ndarray:

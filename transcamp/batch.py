@@ -1,8 +1,10 @@
 """Windows of frames -> padded model batches, the same for training and prediction.
 
-A batch is a dict of tensors of B windows padded to N nodes (``docs/architecture.md``): the
-view-graph tensors of ``graph.viewgraph.collate``, node features (cached embeddings) or images
-(a fine-tuned backbone), the frame order, and in training the targets ``q_gt`` / ``t_gt``.
+A batch is a dict of B windows padded to N nodes (``docs/architecture.md``): the view-graph
+arrays of ``graph.viewgraph.collate``, node features (cached embeddings) or images (a fine-tuned
+backbone), the frame order, and in training the targets ``q_gt`` / ``t_gt``. It is assembled in
+numpy (:func:`assemble_arrays`, what an exported network in ONNX Runtime reads) and handed to a
+PyTorch model as tensors (:func:`to_tensors`).
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-import torch
 
-from transcamp.anchors import NO_GEOMETRY
 from transcamp.graph.viewgraph import collate, empty_graph
+from transcamp.lazy_torch import torch
+
+# the two-view geometry ``qw qx qy qz dx dy dz m`` of an anchor without a verified match: padding too
+NO_GEOMETRY = np.array([1, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
 
 
 def window_graph(graph_cache, names: Sequence[str]):
@@ -23,49 +27,63 @@ def window_graph(graph_cache, names: Sequence[str]):
     return graph_cache.graph(list(names))
 
 
-def assemble_batch(window_frames: Sequence[Sequence], graphs: Sequence, node_features: Sequence[torch.Tensor],
-                   normalizers: Sequence | None = None) -> dict:
-    """Model batch from per-window frames, ViewGraphs and ``[n,C]`` features (or ``[n,3,H,W]``
-    images, which become ``batch["images"]``, for a model with its own backbone).
+def assemble_arrays(window_frames: Sequence[Sequence], graphs: Sequence, node_features: Sequence,
+                    normalizers: Sequence | None = None) -> dict:
+    """Model batch (numpy arrays) from per-window frames, ViewGraphs and ``[n,C]`` features (or
+    ``[n,3,H,W]`` images, which become ``batch["images"]``, for a model with its own backbone);
+    features may be numpy arrays or CPU tensors.
 
     ``normalizers`` (one per window) adds the targets ``q_gt``/``t_gt`` (translation normalised).
     """
     batch = collate(list(graphs))
     B, N = batch["node_mask"].shape
-    feats = torch.zeros((B, N) + tuple(node_features[0].shape[1:]), dtype=torch.float32)
-    order = torch.zeros(B, N, dtype=torch.long)
+    feats = np.zeros((B, N) + tuple(node_features[0].shape[1:]), dtype=np.float32)
+    order = np.zeros((B, N), dtype=np.int64)
     for b, f in enumerate(node_features):
-        feats[b, : f.shape[0]] = f
-        order[b, : f.shape[0]] = torch.arange(f.shape[0])
-    batch["images" if feats.dim() == 5 else "features"], batch["order"] = feats, order
+        feats[b, : f.shape[0]] = np.asarray(f)
+        order[b, : f.shape[0]] = np.arange(f.shape[0])
+    batch["images" if feats.ndim == 5 else "features"], batch["order"] = feats, order
     if normalizers is not None:
-        q_gt = torch.zeros(B, N, 4)
+        q_gt = np.zeros((B, N, 4), np.float32)
         q_gt[..., 0] = 1
-        t_gt = torch.zeros(B, N, 3)
+        t_gt = np.zeros((B, N, 3), np.float32)
         for b, (win, norm) in enumerate(zip(window_frames, normalizers)):
             q = np.stack([f.q for f in win])
             t = np.stack([f.t for f in win])
             if norm is not None:
                 t = np.asarray(norm.normalize(t))
-            q_gt[b, : len(win)] = torch.as_tensor(q, dtype=torch.float32)
-            t_gt[b, : len(win)] = torch.as_tensor(t, dtype=torch.float32)
+            q_gt[b, : len(win)] = q
+            t_gt[b, : len(win)] = t
         batch["q_gt"], batch["t_gt"] = q_gt, t_gt
     return batch
 
 
-def make_batch(frames: Sequence, windows: Sequence[Sequence[int]], graph_cache, node_features: Sequence[torch.Tensor],
-               normalizer=None, targets: bool = False) -> dict:
+def assemble_batch(window_frames: Sequence[Sequence], graphs: Sequence, node_features: Sequence,
+                   normalizers: Sequence | None = None) -> dict:
+    """:func:`assemble_arrays` as torch tensors."""
+    return to_tensors(assemble_arrays(window_frames, graphs, node_features, normalizers))
+
+
+def make_batch(frames: Sequence, windows: Sequence[Sequence[int]], graph_cache, node_features: Sequence,
+               normalizer=None, targets: bool = False, arrays: bool = False) -> dict:
     """Model batch of ``windows`` (lists of indices into ``frames``) from one graph cache.
 
     ``node_features[b]`` is the ``[n_b, C]`` feature (or ``[n_b,3,H,W]`` image) of window ``b``'s
     frames; ``graph_cache``
     ``None`` gives graphs of isolated nodes (the PoseNet variant needs no matching);
-    ``targets`` adds ``q_gt``/``t_gt`` (translation normalised with ``normalizer``).
+    ``targets`` adds ``q_gt``/``t_gt`` (translation normalised with ``normalizer``); ``arrays``
+    keeps the numpy arrays (:func:`assemble_arrays`) instead of tensors.
     """
     window_frames = [[frames[i] for i in w] for w in windows]
     graphs = [window_graph(graph_cache, [f.name for f in win]) for win in window_frames]
     norms = [normalizer] * len(windows) if targets else None
-    return assemble_batch(window_frames, graphs, node_features, norms)
+    batch = assemble_arrays(window_frames, graphs, node_features, norms)
+    return batch if arrays else to_tensors(batch)
+
+
+def to_tensors(batch: dict) -> dict:
+    """The numpy arrays of a batch as torch tensors (shared memory, no copy)."""
+    return {k: (torch.from_numpy(v) if isinstance(v, np.ndarray) else v) for k, v in batch.items()}
 
 
 def to_device(batch: dict, device: torch.device | str) -> dict:
@@ -73,11 +91,12 @@ def to_device(batch: dict, device: torch.device | str) -> dict:
 
 
 
-def pad_nodes(rows: Sequence[torch.Tensor], shape: tuple, fill=None) -> torch.Tensor:
-    """Per-window ``[n_b, ...]`` tensors padded to ``[B, N, ...]`` (zeros, or the row ``fill``)."""
-    out = torch.zeros(tuple(shape) + tuple(rows[0].shape[1:]), dtype=rows[0].dtype)
+def pad_nodes(rows: Sequence[np.ndarray], shape: tuple, fill=None) -> np.ndarray:
+    """Per-window ``[n_b, ...]`` arrays padded to ``[B, N, ...]`` (zeros, or the row ``fill``)."""
+    rows = [np.asarray(r) for r in rows]
+    out = np.zeros(tuple(shape) + rows[0].shape[1:], dtype=rows[0].dtype)
     if fill is not None:
-        out[:] = torch.as_tensor(fill, dtype=out.dtype)
+        out[:] = np.asarray(fill, dtype=out.dtype)
     for b, r in enumerate(rows):
         out[b, : r.shape[0]] = r
     return out
@@ -102,13 +121,13 @@ def batch_from_items(parts: list, items) -> tuple[dict, list[list[str]]]:
         norms.append(part.normalizer)
         if pick is not None:
             rows = np.asarray(w).reshape((-1,) + (1,) * (np.ndim(pick) - 1))  # a list of picks per node: [n, k]
-            anchors.append(torch.as_tensor(part.anchors[rows, pick], dtype=torch.long))
+            anchors.append(np.asarray(part.anchors[rows, pick], dtype=np.int64))
             if part.anchor_geometry is not None:
-                geometry.append(torch.as_tensor(part.anchor_geometry[rows, pick]))
-    batch = assemble_batch(frames, graphs, feats, norms)
+                geometry.append(np.asarray(part.anchor_geometry[rows, pick]))
+    batch = assemble_arrays(frames, graphs, feats, norms)
     if anchors:
         batch["anchor_index"] = pad_nodes(anchors, batch["node_mask"].shape)
     if geometry:
         batch["anchor_geom"] = pad_nodes(geometry, batch["node_mask"].shape, NO_GEOMETRY)
-    return batch, [[f.name for f in win] for win in frames]
+    return to_tensors(batch), [[f.name for f in win] for win in frames]
 

@@ -173,6 +173,30 @@ def window_size(cfg: dict) -> int:
     return 1 if not needs_graph(cfg["model"]["variant"]) else int(cfg["graph"]["window"])
 
 
+class RunSettings:
+    """What a trained run's config says about prediction, for any object with the run's
+    ``config`` and ``variant`` (``runs.Run``, and ``exported.ExportedRun`` without torch)."""
+
+    config: dict
+    variant: str
+
+    @property
+    def window_size(self) -> int:
+        return window_size(self.config)
+
+    @property
+    def skip(self) -> int:
+        return int(self.config["graph"]["skip"])
+
+    @property
+    def unordered(self) -> bool:
+        return bool(self.config["graph"].get("unordered", False))
+
+    @property
+    def uses_graph(self) -> bool:
+        return needs_graph(self.variant)
+
+
 def trains_backbone(backbone_cfg: dict) -> bool:
     """Whether a backbone section fine-tunes (``freeze`` partial or none)."""
     return backbone_cfg.get("freeze", "all") != "all"

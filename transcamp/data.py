@@ -9,28 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
-
-import torch
+from typing import Any
 
 from transcamp.config import data_sections, fine_tunes
 from transcamp.datasets import load_section
-from transcamp.embeddings import compute_embeddings
+from transcamp.embeddings import augment_crop, embed
 from transcamp.errors import TransCampError
 from transcamp.graph.prepare import prepare_graph_cache
-from transcamp.io import dataset_cache_dir
 from transcamp.preprocess import FrameImages, PoseNormalizer
-
-
-def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, copies: int = 0, seed: int = 0,
-          progress: bool = True) -> torch.Tensor:
-    """Cached frozen-backbone features of ``frames`` (``[1+copies,M,C]``)."""
-    feats = compute_embeddings(frames, dataset_cache_dir(cache_root, frames), backbone_cfg["name"],
-                               backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
-                               batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
-                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"),
-                               crop=augment_crop(backbone_cfg))
-    return feats if copies else feats.unsqueeze(0)
 
 
 def image_source(cfg: dict) -> FrameImages | None:
@@ -39,12 +25,6 @@ def image_source(cfg: dict) -> FrameImages | None:
         return None
     bb = cfg["backbone"]
     return FrameImages(bb["name"], int(bb["short_side"]), seed=int(cfg["train"]["seed"]), crop=augment_crop(bb))
-
-
-def augment_crop(backbone_cfg: dict) -> float:
-    """``backbone.augment_crop``; 0 in the config of a run trained before the key existed (a run's
-    ``config.yaml`` is read as it was written)."""
-    return float(backbone_cfg.get("augment_crop") or 0.0)
 
 
 def dataset_label(section: dict) -> str:

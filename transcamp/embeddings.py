@@ -3,8 +3,10 @@
 With a frozen backbone (the default on CPU) the network only ever sees each image through its
 pooled feature vector, so the features are computed once per frame and stored under
 ``cache_dir/embeddings/<key>/`` where ``key`` names the backbone, its weights and the image size;
-inside, shard files map frame names to features. Work is saved after every batch, so an
-interrupted computation resumes where it stopped.
+inside, shard files (``shard-NNNNNN.npz``: ``names`` and ``features``; ``.pt`` shards of older
+caches are still read) map frame names to features. Work is saved after every batch, so an
+interrupted computation resumes where it stopped. With a runtime other than PyTorch and its
+export cached, nothing here imports torch (``as_numpy=True``; docs/usage.md, "Localize without torch").
 
 Augmentation with a frozen backbone means cached features of photometrically augmented copies:
 ``copies=K`` stores K augmented versions of every frame (copy ``k`` of a frame is always made
@@ -28,14 +30,13 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
-from transcamp.io import write_atomic_torch
-from transcamp.model import build_backbone
+from transcamp.io import dataset_cache_dir, write_atomic_npz
+from transcamp.lazy_torch import torch
 from transcamp.model.runtime import (
-    PooledBackbone,
+    device_type,
     load_runtime_backbone,
     requested_runtime,
     resolve_runtime,
@@ -43,7 +44,7 @@ from transcamp.model.runtime import (
 )
 from transcamp.preprocess import augmented_copy, load_image
 
-_SHARD_RE = re.compile(r"^shard-(\d+)\.pt$")
+_SHARD_RE = re.compile(r"^shard-(\d+)\.(npz|pt)$")
 
 
 def cache_key(backbone: str, weights: str | None, short_side: int, copy: int = 0, seed: int = 0,
@@ -63,7 +64,7 @@ class FeatureStore:
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
-        self.features: dict[str, torch.Tensor] = {}
+        self.features: dict[str, np.ndarray] = {}
         self._next = 0
         if self.folder.exists():
             for path in sorted(self.folder.iterdir()):
@@ -72,25 +73,34 @@ class FeatureStore:
                     continue
                 self._next = max(self._next, int(m.group(1)) + 1)
                 try:
-                    shard = torch.load(path, map_location="cpu", weights_only=True)
+                    names, feats = _read_shard(path)
                 except Exception:
                     continue  # a shard cut short by a kill: its frames are recomputed
-                for name, feat in zip(shard["names"], shard["features"]):
+                for name, feat in zip(names, feats):
                     self.features[name] = feat
 
     def missing(self, names: Sequence[str]) -> list[str]:
         return [n for n in names if n not in self.features]
 
-    def add(self, names: Sequence[str], feats: torch.Tensor) -> None:
+    def add(self, names: Sequence[str], feats: np.ndarray) -> None:
         """Store a batch and write it to a new shard at once (temp file + rename)."""
-        feats = feats.detach().to("cpu", torch.float32).contiguous()
-        write_atomic_torch(self.folder / f"shard-{self._next:06d}.pt", {"names": list(names), "features": feats})
+        feats = np.ascontiguousarray(feats, dtype=np.float32)
+        write_atomic_npz(self.folder / f"shard-{self._next:06d}.npz", names=np.asarray(list(names), dtype=str),
+                         features=feats)
         self._next += 1
         for name, feat in zip(names, feats):
             self.features[name] = feat
 
-    def stack(self, names: Sequence[str]) -> torch.Tensor:
-        return torch.stack([self.features[n] for n in names])
+    def stack(self, names: Sequence[str]) -> np.ndarray:
+        return np.stack([self.features[n] for n in names])
+
+
+def _read_shard(path: Path) -> tuple[list[str], np.ndarray]:
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            return [str(n) for n in z["names"]], np.asarray(z["features"], np.float32)
+    shard = torch.load(path, map_location="cpu", weights_only=True)  # an older cache's shard
+    return list(shard["names"]), shard["features"].float().numpy()
 
 
 class BackboneEncoder:
@@ -103,13 +113,13 @@ class BackboneEncoder:
     """
 
     def __init__(self, name: str, weights: str | None = "imagenet", short_side: int = 256,
-                 device: str | torch.device = "cpu", runtime: str | None = None, threads: int | None = None,
+                 device="cpu", runtime: str | None = None, threads: int | None = None,
                  export_folder: str | Path | None = None):
         self.name, self.weights, self.short_side = name, weights, int(short_side)
-        self.device = torch.device(device)
+        self.device = device
         self.threads = resolve_threads(threads)
         self.net = self.session = None
-        self.runtime = resolve_runtime(runtime, self.device, str(weights))
+        self.runtime = resolve_runtime(runtime, device, str(weights))
         if self.runtime != "torch":
             try:
                 self.session = load_runtime_backbone(name, str(weights), self.runtime, self._torch_backbone,
@@ -120,28 +130,37 @@ class BackboneEncoder:
                 warnings.warn(f"backbone {name}: {exc}; running it in PyTorch", stacklevel=2)
                 self.runtime = "torch"
         if self.runtime == "torch":  # the module the export is made from: the same normalisation
+            from transcamp.model.backbones import PooledBackbone
+
+            self.device = torch.device(device)
             self.net = PooledBackbone(self._torch_backbone()).to(self.device).eval()
             if self.device.type == "cpu":
                 self.net = self.net.to(memory_format=torch.channels_last)
 
     def _torch_backbone(self):
-        net = build_backbone(self.name, weights=str(self.weights), freeze="all").to(self.device).eval()
+        from transcamp.model.backbones import build_backbone
+
+        net = build_backbone(self.name, weights=str(self.weights), freeze="all").to(device_type(self.device)).eval()
         for p in net.parameters():
             p.requires_grad_(False)
         return net
 
-    @torch.inference_mode()
     def encode(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """uint8 HxWx3 images (same size) -> [B,C] float32 features on the CPU."""
+        return torch.from_numpy(self.encode_arrays(images))
+
+    def encode_arrays(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """:meth:`encode` as a numpy array (in ONNX Runtime or OpenVINO, without torch)."""
         x = np.ascontiguousarray(np.stack(images))
         if self.session is not None:  # the export normalises the uint8 images itself
-            return torch.from_numpy(self.session(x))
+            return self.session(x)
         x = torch.from_numpy(x)  # [B,H,W,3]: PooledBackbone's NCHW view of it is channels_last
-        if self.device.type == "cuda":
-            with torch.autocast("cuda", dtype=torch.float16):
-                return self.net(x.to(self.device)).float().cpu()
-        with torch_threads(self.threads):
-            return self.net(x).float().clone()
+        with torch.inference_mode():
+            if self.device.type == "cuda":
+                with torch.autocast("cuda", dtype=torch.float16):
+                    return self.net(x.to(self.device)).float().cpu().numpy()
+            with torch_threads(self.threads):
+                return self.net(x).float().numpy().copy()
 
 
 @contextlib.contextmanager
@@ -159,10 +178,11 @@ def torch_threads(n: int):
 
 def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = "efficientnet_lite0",
                        weights: str | None = "imagenet", short_side: int = 256, copies: int = 0,
-                       seed: int = 0, batch_size: int = 16, device: str | torch.device = "cpu",
+                       seed: int = 0, batch_size: int = 16, device="cpu",
                        progress: bool = True, encoder: BackboneEncoder | None = None, runtime: str | None = None,
-                       threads: int | None = None, crop: float = 0.0) -> torch.Tensor:
-    """Pooled features of ``frames``: ``[M,C]``, or ``[1+copies,M,C]`` when ``copies > 0``.
+                       threads: int | None = None, crop: float = 0.0, as_numpy: bool = False):
+    """Pooled features of ``frames``: ``[M,C]``, or ``[1+copies,M,C]`` when ``copies > 0`` (a
+    float32 tensor, or a numpy array with ``as_numpy``).
 
     Entry 0 along the first axis is the plain image, entries ``1..copies`` augmented copies.
     Features already in ``cache_dir`` are read back, the rest computed and written batch by batch.
@@ -203,16 +223,36 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
                 bar.update(len(chunk))
             bar.close()
         out.append(store.stack(names))
-    return out[0] if copies == 0 else torch.stack(out)
+    feats = out[0] if copies == 0 else np.stack(out)
+    return feats if as_numpy else torch.from_numpy(feats)
 
 
-def _encode_mixed(encoder: BackboneEncoder, images: list[np.ndarray]) -> torch.Tensor:
+def _encode_mixed(encoder, images: list[np.ndarray]) -> np.ndarray:
     """Encode images that may differ in size (grouped by shape, original order kept)."""
-    feats: list[torch.Tensor | None] = [None] * len(images)
+    encode = getattr(encoder, "encode_arrays", None) or encoder.encode  # (a test's encoder may have only encode)
+    feats: list[np.ndarray | None] = [None] * len(images)
     groups: dict[tuple, list[int]] = {}
     for i, img in enumerate(images):
         groups.setdefault(img.shape, []).append(i)
     for idx in groups.values():
-        for i, f in zip(idx, encoder.encode([images[i] for i in idx])):
+        for i, f in zip(idx, np.asarray(encode([images[i] for i in idx]))):
             feats[i] = f
-    return torch.stack(feats)
+    return np.stack(feats)
+
+
+def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, copies: int = 0, seed: int = 0,
+          progress: bool = True, as_numpy: bool = False):
+    """Cached frozen-backbone features of ``frames`` with a run's ``backbone`` settings
+    (``[1+copies,M,C]``), in the per-dataset cache folder under ``cache_root``."""
+    feats = compute_embeddings(frames, dataset_cache_dir(cache_root, frames), backbone_cfg["name"],
+                               backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
+                               batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
+                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"),
+                               crop=augment_crop(backbone_cfg), as_numpy=as_numpy)
+    return feats if copies else feats[None]
+
+
+def augment_crop(backbone_cfg: dict) -> float:
+    """``backbone.augment_crop``; 0 in the config of a run trained before the key existed (a run's
+    ``config.yaml`` is read as it was written)."""
+    return float(backbone_cfg.get("augment_crop") or 0.0)

@@ -26,6 +26,7 @@ import argparse
 import copy
 import json
 import math
+import os
 import warnings
 from pathlib import Path
 from typing import List, Tuple
@@ -36,6 +37,7 @@ from torch import nn
 
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
+from transcamp.exported import network_path
 from transcamp.model import build_backbone
 from transcamp.poses import quat_to_matrix
 from transcamp.preprocess import ImageNormalizer
@@ -455,7 +457,25 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bo
 
     if fmt not in FORMATS:
         raise TransCampError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
-    run = load_run(run_dir, "cpu")
+    return export_loaded(load_run(run_dir, "cpu"), fmt, out, with_backbone, check, image_size, opset)
+
+
+def cache_network(run) -> Path:
+    """Write the ONNX export of a loaded run (on the CPU) where ``exported.network_path`` looks for
+    it, checked against PyTorch; written to a temporary name first, so a reader never sees half a file."""
+    path = network_path(run.run_dir)
+    part = path.with_name(f"{path.stem}.{os.getpid()}.part.onnx")
+    try:
+        export_loaded(run, "onnx", part)
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
+    return path
+
+
+def export_loaded(run, fmt: str, out: str | Path, with_backbone: bool = False, check: bool = True,
+                  image_size: Tuple[int, int] = (341, 256), opset: int = 17) -> dict:
+    """:func:`export_run` of a run already loaded (``runs.load_run``) on the CPU."""
     net = build_exportable(run, with_backbone)
     meta = _metadata(run, net, fmt, with_backbone)
     size = image_size if with_backbone else None

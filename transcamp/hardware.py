@@ -21,6 +21,21 @@ if TYPE_CHECKING:
     import torch
 
 
+def surely_cpu(requested: str = "auto") -> bool:
+    """Whether ``--device requested`` resolves to the CPU, told without importing torch: ``cpu``,
+    or ``auto`` where no GPU can be seen (``$CUDA_VISIBLE_DEVICES`` empty or ``-1``, or no NVIDIA
+    or AMD device node in /dev). False where unsure: :func:`resolve_device` then decides."""
+    requested = str(requested)
+    if requested == "cpu":
+        return True
+    if requested != "auto":
+        return False
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
+        return True
+    dev = Path("/dev")
+    return platform.system() == "Linux" and not any(dev.glob("nvidia[0-9]*")) and not (dev / "kfd").exists()
+
+
 def resolve_device(requested: str = "auto", local_rank: int | None = None) -> torch.device:
     """``auto`` -> CUDA when available, else the CPU; ``cuda`` -> this process's GPU
     (``local_rank`` under torchrun); anything else as given. A GPU that is not there is an error."""

@@ -178,24 +178,55 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
     return K
 
 
-def load_pipeline() -> SimpleNamespace:
-    """What the pipeline calls, from modules that import torch (3-4 s of start-up on a small
-    machine). They load on first use, so that the command describes the images meanwhile
-    (:func:`early_features`); ``import transcamp.localize`` itself does not import torch."""
-    from transcamp.data import embed
-    from transcamp.datasets import Frame
+def load_pipeline(network: bool = True) -> SimpleNamespace:
+    """What the pipeline calls. Its modules load on first use, so that the command describes the
+    images meanwhile (:func:`early_features`); ``import transcamp.localize`` itself does not
+    import torch. ``network=False`` loads only the torch-free stages (the run predicts from its
+    ONNX export, ``transcamp.exported``); ``True`` adds the PyTorch run loader, the export and
+    ``--refine`` (with torch: 3-4 s of start-up on a small machine)."""
+    from transcamp.embeddings import embed
     from transcamp.graph.cache import prefetch_features, window_pairs
     from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
     from transcamp.posefile import write_poses
     from transcamp.predict import inference_windows, predict_frames
-    from transcamp.refine import format_report
-    from transcamp.refine.runs import check_refine, refine_run_predictions
-    from transcamp.runs import load_run
 
-    return SimpleNamespace(**{f.__name__: f for f in (
-        embed, Frame, prefetch_features, window_pairs, graph_cache_dir, graph_settings, prepare_graph_cache,
-        write_poses, inference_windows, predict_frames, format_report, check_refine, refine_run_predictions,
-        load_run)})
+    stages = [embed, prefetch_features, window_pairs, graph_cache_dir, graph_settings, prepare_graph_cache,
+              write_poses, inference_windows, predict_frames]
+    if network:
+        from transcamp.export import cache_network
+        from transcamp.refine import format_report
+        from transcamp.refine.runs import check_refine, refine_run_predictions
+        from transcamp.runs import load_run
+
+        stages += [cache_network, format_report, check_refine, refine_run_predictions, load_run]
+    return SimpleNamespace(**{f.__name__: f for f in stages})
+
+
+def exported_run(checkpoint: str | Path, device: str, refine, correction: dict | None):
+    """The run predicting from its cached ONNX export (``exported.load_exported_run``), without
+    torch; None where it cannot (:func:`localize` then loads it in PyTorch)."""
+    from transcamp.exported import load_exported_run
+
+    run_dir = Path(checkpoint)
+    return load_exported_run(run_dir.parent if run_dir.is_file() else run_dir, device, bool(refine), correction)
+
+
+def export_for_later(P: SimpleNamespace, run, device: str, refine, correction: dict | None):
+    """After loading ``run`` in PyTorch: where it could predict from an ONNX export but none is
+    cached, write one (once per run; a warning where that fails) and predict from it, so that
+    this and every later localize of the run give the same poses. Else ``run`` itself."""
+    from transcamp.exported import why_not
+
+    if why_not(run.config, device, bool(refine), correction) is not None:
+        return run
+    try:
+        path = P.cache_network(run)
+    except (TransCampError, OSError) as exc:
+        print(f"transcamp localize: warning: the network stays in PyTorch: {exc}", file=sys.stderr)
+        return run
+    print(f"transcamp localize: exported the network to {path}; later runs of this run skip PyTorch",
+          file=sys.stderr)
+    return exported_run(run.run_dir, device, refine, correction) or run
 
 
 def frame_name(path: Path, root: Path) -> str:
@@ -205,7 +236,8 @@ def frame_name(path: Path, root: Path) -> str:
 
 def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None) -> list:
     """Frames of the query images (identity placeholder poses), in the given order."""
-    Frame = load_pipeline().Frame
+    from transcamp.datasets import Frame
+
     return [Frame(name=frame_name(p, root), image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
                   sequence="query" if sequential else "", index=i, split="test", K=K) for i, p in enumerate(paths)]
 
@@ -243,8 +275,6 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     ``{"scale": S, "threshold": T}`` for an anchored run (``Run.set_correction``; None keeps the run's).
     """
     check_output_file(out, "--out")
-    P = load_pipeline()
-
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
     images = Path(images)
@@ -254,8 +284,15 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     if images.is_file() and not video:
         raise TransCampError(f"--images {images}: not a folder or a video ({', '.join(VIDEO_EXTS)})")
     sequential = video if sequential is None else sequential
-    device = resolve_device(device)
-    run = P.load_run(checkpoint, device, option="--checkpoint")
+    run = exported_run(checkpoint, device, refine, correction)
+    P = load_pipeline(network=run is None)
+    if run is None:
+        device = resolve_device(device)
+        run = export_for_later(P, P.load_run(checkpoint, device, option="--checkpoint"), str(device), refine,
+                               correction)
+    exported = getattr(run.model, "takes_arrays", False)
+    if exported:
+        device = "cpu"
     shrink = run.set_correction(**(correction or {}))
     run_dir = run.run_dir
     window = run.window_size if window is None else int(window)
@@ -292,7 +329,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         if run.uses_graph and window > 1:
             features = P.prefetch_features(P.graph_cache_dir(frames, cache_root), settings, frames,
                                            run.config["graph"].get("workers"), computed)
-        emb = P.embed(frames, cache_root, run.config["backbone"], device, progress=progress)[0]
+        emb = P.embed(frames, cache_root, run.config["backbone"], device, progress=progress, as_numpy=exported)[0]
         graph = None
         if features is not None:
             features.wait()
@@ -300,7 +337,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             graph = P.prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
                                           pairs=P.window_pairs(frames, windows), summary=False, keep=True,
                                           persist=persist)
-        q, t, extras = P.predict_frames(run.model.to(device), frames, graph, emb, run.normalizer, window, skip,
+        model = run.model if exported else run.model.to(device)
+        q, t, extras = P.predict_frames(model, frames, graph, emb, run.normalizer, window, skip,
                                         device, progress=progress, unordered=not sequential,
                                         images=run.image_source(),
                                         anchors=run.anchors(frames, emb, cache_root, progress, train, persist))

@@ -20,7 +20,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+
+from transcamp.lazy_torch import torch
 
 _EPS = 1e-12
 
@@ -361,7 +362,8 @@ class Pose:
         return cls(q_w2c, t_w2c).inverse()
 
     @classmethod
-    def identity(cls, shape: tuple[int, ...] = (), dtype=torch.float64) -> "Pose":
+    def identity(cls, shape: tuple[int, ...] = (), dtype=None) -> "Pose":
+        dtype = torch.float64 if dtype is None else dtype
         q = torch.zeros(shape + (4,), dtype=dtype)
         q[..., 0] = 1.0
         return cls(q, torch.zeros(shape + (3,), dtype=dtype))
@@ -437,10 +439,9 @@ def relative_qt(qi: torch.Tensor, ti: torch.Tensor, qj: torch.Tensor, tj: torch.
     return q, t
 
 
-def random_rotation_quat(n: int, generator: torch.Generator | None = None,
-                         dtype=torch.float64) -> torch.Tensor:
-    """Uniformly random unit quaternions (w >= 0), by normalising 4-d Gaussian samples."""
-    q = torch.randn((n, 4), generator=generator, dtype=dtype)
+def random_rotation_quat(n: int, generator: torch.Generator | None = None, dtype=None) -> torch.Tensor:
+    """Uniformly random unit quaternions (w >= 0), by normalising 4-d Gaussian samples (float64 by default)."""
+    q = torch.randn((n, 4), generator=generator, dtype=torch.float64 if dtype is None else dtype)
     return quat_canonical(quat_normalize(q))
 
 

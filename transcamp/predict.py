@@ -3,7 +3,10 @@
 Training validation, ``transcamp eval``, ``transcamp localize`` and the benchmarks all call
 :func:`predict_frames`. Every localizer answers one interface, ``model(batch) -> dict``: the
 networks return ``q`` and a normalised ``t``; the retrieval baseline returns ``t_world`` (its
-poses are world units already) and the index of the training image it retrieved.
+poses are world units already) and the index of the training image it retrieved. A PyTorch
+localizer gets tensors on its device; one with ``takes_arrays = True`` (``exported.ExportedLocalizer``,
+a run's network in ONNX Runtime) gets the numpy batch and returns numpy arrays, and then
+nothing here imports torch.
 
 Windows come from ``windows.test_windows`` (sequential data: every frame in exactly one window,
 so every frame gets exactly one prediction) or, for unordered sets (``graph.unordered``), from
@@ -16,19 +19,18 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
-from transcamp.anchors import NO_GEOMETRY
-from transcamp.batch import make_batch, pad_nodes, to_device
+from transcamp.batch import NO_GEOMETRY, make_batch, pad_nodes, to_device, to_tensors
 from transcamp.errors import TransCampError
+from transcamp.lazy_torch import torch
 from transcamp.poses import quat_canonical, quat_normalize
 from transcamp.windows import neighbour_windows, test_windows
 
 # per-node outputs of a localizer that predictions keep, one value per frame
 PER_FRAME_OUTPUTS = ("retrieved", "similarity")
 
-def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddings: torch.Tensor | None = None,
+def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddings=None,
                       unordered: bool = False) -> tuple[list[list[int]], list[list[int]]]:
     """(windows, for each window the positions whose prediction is kept).
 
@@ -38,16 +40,31 @@ def inference_windows(frames: Sequence, window_size: int, skip: int = 1, embeddi
     if unordered and len(frames) > 1 and window_size > 1:
         if embeddings is None:
             raise TransCampError("unordered windows need one descriptor per frame")
-        desc = embeddings if embeddings.dim() == 2 else embeddings[0]
-        windows = [list(map(int, w)) for w in neighbour_windows(desc.numpy(), window_size)]
+        desc = embeddings if embeddings.ndim == 2 else embeddings[0]
+        windows = [list(map(int, w)) for w in neighbour_windows(np.asarray(desc), window_size)]
         return windows, [[0] for _ in windows]
     windows = [list(map(int, w)) for w in test_windows(frames, window_size, skip)]
     return windows, [list(range(len(w))) for w in windows]
 
 
-@torch.no_grad()
-def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tensor, normalizer,
-                   window_size: int, skip: int = 1, device: str | torch.device = "cpu",
+def _numpy_outputs(model, device):
+    """``batch (numpy) -> outputs (numpy)`` of a localizer (see the module docstring)."""
+    if getattr(model, "takes_arrays", False):
+        return model
+    device = torch.device(device)
+
+    def run(batch: dict) -> dict:
+        with torch.no_grad():
+            out = model(to_device(to_tensors(batch), device))
+        half = (torch.float16, torch.bfloat16)  # (AMP) read as float32
+        return {k: (v.float() if v.dtype in half else v).cpu().numpy() for k, v in out.items()
+                if isinstance(v, torch.Tensor)}
+
+    return run
+
+
+def predict_frames(model, frames: Sequence, graph_cache, embeddings, normalizer,
+                   window_size: int, skip: int = 1, device="cpu",
                    batch_windows: int = 8, progress: bool = False,
                    unordered: bool = False, images=None, anchors=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Predict the pose of every frame exactly once.
@@ -67,7 +84,7 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
     frames = list(frames)
     if not frames:
         raise TransCampError("predict_frames: no frames to predict")
-    if embeddings.dim() == 3:
+    if embeddings.ndim == 3:
         embeddings = embeddings[0]
     if embeddings.shape[0] != len(frames):
         raise TransCampError(f"predict_frames: {embeddings.shape[0]} embeddings for {len(frames)} frames")
@@ -79,7 +96,7 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
                              "anchors=anchors.query_anchors(...)")
     if anchors is not None and (anchors[0].shape[0] != len(frames) or anchors[1].shape[:2] != anchors[0].shape):
         raise TransCampError(f"predict_frames: anchors for {anchors[0].shape[0]} frames, expected {len(frames)}")
-    device = torch.device(device)
+    call = _numpy_outputs(model, device)
     windows, keep = inference_windows(frames, window_size, skip, embeddings, unordered)
     M = len(frames)
     q_out = np.full((M, 4), np.nan)
@@ -88,7 +105,7 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
     attention: list[np.ndarray | None] = []
     edges: list[np.ndarray] = []
     per_frame: dict[str, np.ndarray] = {}  # extra per-node outputs (retrieval: retrieved, similarity)
-    was_training = model.training
+    was_training = getattr(model, "training", False)
     model.eval()
     try:
         starts = range(0, len(windows), batch_windows)
@@ -97,19 +114,17 @@ def predict_frames(model, frames: Sequence, graph_cache, embeddings: torch.Tenso
         for start in starts:
             chunk = windows[start:start + batch_windows]
             feats = [images([frames[i] for i in w]) if images is not None else embeddings[w] for w in chunk]
-            batch = make_batch(frames, chunk, graph_cache, feats)
+            batch = make_batch(frames, chunk, graph_cache, feats, arrays=True)
             if anchors is not None:
                 batch["anchor_index"] = pad_nodes([anchors[0][w] for w in chunk], batch["node_mask"].shape)
                 batch["anchor_geom"] = pad_nodes([anchors[1][w] for w in chunk], batch["node_mask"].shape, NO_GEOMETRY)
-            batch = to_device(batch, device)
-            out = model(batch)
-            q = out["q"].float().cpu().numpy()
+            out = call(batch)
+            q = out["q"].astype(np.float32)
             world = "t_world" in out
-            t = (out["t_world"] if world else out["t"]).double().cpu().numpy()
-            node_extras = {k: v.cpu().numpy() for k, v in out.items() if k in PER_FRAME_OUTPUTS}
+            t = np.asarray(out["t_world"] if world else out["t"], dtype=np.float64)
+            node_extras = {k: v for k, v in out.items() if k in PER_FRAME_OUTPUTS}
             att = out.get("attention")
-            att = att.float().cpu().numpy() if isinstance(att, torch.Tensor) else None
-            em = batch["edge_mask"].cpu().numpy()
+            em = batch["edge_mask"]
             for b, w in enumerate(chunk):
                 n = len(w)
                 off_diag = em[b, :n, :n] & ~np.eye(n, dtype=bool)

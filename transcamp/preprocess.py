@@ -13,15 +13,12 @@ import hashlib
 
 import cv2
 import numpy as np
-import torch
 
 from transcamp import poses
 from transcamp.errors import TransCampError
 from transcamp.io import read_rgb
-from transcamp.model.backbones import backbone_stats
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from transcamp.lazy_torch import torch
+from transcamp.model.weights import IMAGENET_MEAN, IMAGENET_STD, backbone_stats
 
 
 def resized_shape(width: int, height: int, short_side: int) -> tuple[int, int]:
@@ -52,8 +49,7 @@ class ImageNormalizer:
 
     @classmethod
     def for_backbone(cls, name: str) -> "ImageNormalizer":
-        """The statistics the pretrained backbone was trained with (``model.backbones.backbone_stats``)."""
-
+        """The statistics the pretrained backbone was trained with (``model.weights.backbone_stats``)."""
         return cls(*backbone_stats(name))
 
     def fit(self, frames, max_images: int = 200, short_side: int = 64) -> "ImageNormalizer":

@@ -19,7 +19,7 @@ import torch
 import yaml
 
 from transcamp.anchors import query_anchors
-from transcamp.config import cache_root, data_sections, needs_graph, window_size
+from transcamp.config import RunSettings, cache_root, data_sections
 from transcamp.data import embed, image_source
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
@@ -110,8 +110,8 @@ def find_run_dir(path: str | Path, option: str = "--run") -> Path:
 
 
 @dataclass
-class Run:
-    """A trained run read back from its directory.
+class Run(RunSettings):
+    """A trained run read back from its directory (its windows and graph use: ``config.RunSettings``).
 
     ``model`` is a localizer in eval mode (a network, or the ``RetrievalLocalizer``); ``config``
     the resolved training config; ``normalizers`` the ``PoseNormalizer`` of each dataset of the
@@ -130,22 +130,6 @@ class Run:
     @property
     def normalizer(self) -> PoseNormalizer:
         return self.normalizers[0]
-
-    @property
-    def window_size(self) -> int:
-        return window_size(self.config)
-
-    @property
-    def skip(self) -> int:
-        return int(self.config["graph"]["skip"])
-
-    @property
-    def unordered(self) -> bool:
-        return bool(self.config["graph"].get("unordered", False))
-
-    @property
-    def uses_graph(self) -> bool:
-        return needs_graph(self.variant)
 
     def set_correction(self, scale: float | None = None, threshold: float | None = None) -> dict:
         """Predict with another share of an anchored model's learned correction

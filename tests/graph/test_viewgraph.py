@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from transcamp.errors import TransCampError
 from transcamp.graph.features import extract_file
@@ -86,18 +85,18 @@ def test_missing_pairs_are_non_edges(kitti):
 def test_collate_pads_with_masks(graph):
     small = empty_graph(2, kc=16)
     b = collate([graph, small])
-    assert b["node_mask"].shape == (2, 5) and b["node_mask"].dtype == torch.bool
+    assert b["node_mask"].shape == (2, 5) and b["node_mask"].dtype == np.bool_
     assert b["node_mask"][1].tolist() == [True, True, False, False, False]
-    assert b["adj"].shape == (2, 5, 5) and b["adj"].dtype == torch.float32
-    assert torch.equal(b["adj"][0], torch.from_numpy(graph.scores))
+    assert b["adj"].shape == (2, 5, 5) and b["adj"].dtype == np.float32
+    np.testing.assert_array_equal(b["adj"][0], graph.scores)
     assert b["adj"][1].diagonal().tolist() == [1, 1, 0, 0, 0]
     assert not b["edge_mask"][1, 2:].any() and not b["edge_mask"][1, :, 2:].any()
     assert b["edge_mask"][1, :2, :2].diagonal().all()
     assert b["corr"].shape == (2, 5, 5, 16, 4) and b["corr_mask"].shape == (2, 5, 5, 16)
     assert not b["corr_mask"][1].any()
     assert b["rel_init"].shape == (2, 5, 5, 7)
-    assert (b["rel_init"][1, 3, 4] == torch.tensor([1.0, 0, 0, 0, 0, 0, 0])).all()
-    assert torch.equal(b["adj"], b["adj"].transpose(1, 2))
+    assert (b["rel_init"][1, 3, 4] == np.array([1.0, 0, 0, 0, 0, 0, 0])).all()
+    np.testing.assert_array_equal(b["adj"], b["adj"].transpose(0, 2, 1))
 
 
 def test_collate_rejects_mixed_kc_and_empty(graph):

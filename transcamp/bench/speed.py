@@ -56,11 +56,13 @@ from typing import Callable
 import numpy as np
 import torch
 
+from transcamp.batch import to_tensors
 from transcamp.bench.refine_speed import format_refine, measure_refine
 from transcamp.cliargs import default_shared_data, parse_size
 from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
+from transcamp.exported import network_path, read_run_config, why_not
 from transcamp.graph.cache import GraphSettings
 from transcamp.graph.features import extract, load_gray
 from transcamp.graph.matching import match_pair
@@ -246,7 +248,7 @@ class Pipeline:
         return (["torch_contiguous"] if self.device.type == "cpu" else []) + list(self.encoders)
 
     def batch(self, graph, feats) -> dict:
-        batch = collate([graph])
+        batch = to_tensors(collate([graph]))
         n = feats.shape[0]
         batch["features"] = feats.reshape(1, n, -1).float()
         batch["order"] = torch.arange(n).reshape(1, n)
@@ -275,11 +277,12 @@ def profile_window(pipe: Pipeline, n: int, top: int = 12) -> dict:
     return {"window": n, "total_seconds": round(total, 4), "top_own_time": entries}
 
 
-def startup_seconds() -> float:
-    """Wall time of a fresh process that loads ``transcamp localize``'s pipeline modules (torch and
-    the network: the command's start-up, which it spends describing the images in a thread)."""
+def startup_seconds(network: bool = True) -> float:
+    """Wall time of a fresh process that loads ``transcamp localize``'s pipeline modules (the
+    command's start-up, which it spends describing the images in a thread): with torch and the
+    network, or (``network=False``) only those of a run that predicts from its ONNX export."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import transcamp.localize as L; L.load_pipeline()"], check=True,
+    subprocess.run([sys.executable, "-c", f"import transcamp.localize as L; L.load_pipeline({network})"], check=True,
                    capture_output=True)
     return time.perf_counter() - t0
 
@@ -302,26 +305,38 @@ def untrained_run(run_dir: Path, config: str, data_root: Path) -> Path:
 
 def measure_localize(run_dir: Path, scene: Path, frames: int, repeats: int, modes=LOCALIZE_MODES,
                      progress: bool = True) -> dict:
-    """``transcamp localize`` of the ``frames`` images of ``scene/seq-01`` as a whole process, per mode."""
-    out: dict = {"frames": frames, "startup_seconds": [], "definition": (
+    """``transcamp localize`` of the ``frames`` images of ``scene/seq-01`` as a whole process, per mode.
+
+    A first, untimed run writes the network's ONNX export (``transcamp.exported``; its wall time is
+    ``first_run_seconds``), as a user's first localize of a run does; the export is removed afterwards."""
+    out: dict = {"frames": frames, "startup_seconds": [], "startup_exported_seconds": [], "definition": (
         "wall time of `python -m transcamp localize` (fresh process, fresh cache) from images on disk to the poses "
-        "file; fps = frames / wall time")}
+        "file, after a first run that cached the network's ONNX export; fps = frames / wall time"),
+        "network": "PyTorch (" + reason + ")" if (reason := why_not(read_run_config(run_dir), "cpu")) else
+        "ONNX Runtime, from the run's cached export (no torch imported)"}
     walls: dict[str, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-bench-") as tmp:
-        for r in range(repeats):
-            for mode in modes:
+        for r in range(-1, repeats):
+            for mode in modes[:1] if r < 0 else modes:
                 cmd = [sys.executable, "-m", "transcamp", "localize", "--checkpoint", str(run_dir), "--images",
                        str(scene / "seq-01"), "--glob", "*.color.png", "--intrinsics", str(scene / "intrinsics.txt"),
                        "--out", str(Path(tmp) / f"{mode}-{r}.txt"), f"--{mode}", "--device", "cpu", "--quiet"]
                 if progress:
-                    print(f"[bench speed] localize {mode} {r + 1}/{repeats} ...", file=sys.stderr, flush=True)
+                    label = "first run (export)" if r < 0 else f"{r + 1}/{repeats}"
+                    print(f"[bench speed] localize {mode} {label} ...", file=sys.stderr, flush=True)
                 t0 = time.perf_counter()
                 done = subprocess.run(cmd, capture_output=True, text=True)
                 wall = time.perf_counter() - t0
                 if done.returncode != 0:
                     raise TransCampError(f"bench speed: transcamp localize failed: {done.stderr.strip()[-2000:]}")
+                if r < 0:
+                    out["first_run_seconds"] = wall
+                    continue
                 walls[mode].append(wall)
-            out["startup_seconds"].append(startup_seconds())
+            if r >= 0:
+                out["startup_seconds"].append(startup_seconds())
+                out["startup_exported_seconds"].append(startup_seconds(network=False))
+    network_path(run_dir).unlink(missing_ok=True)
     out["command"] = " ".join(cmd[2:]).replace(str(Path(tmp)), "OUT")
     for mode, v in walls.items():
         med = statistics.median(v)
@@ -468,7 +483,8 @@ def format_result(result: dict) -> str:
                      f"({loc['config']} run), whole process: " + "; ".join(
                          f"{m} {loc[m]['fps']:.2f} frames/s ({lo:.2f}-{hi:.2f}, {loc[m]['median_seconds']:.1f} s)"
                          for m in modes for lo, hi in [loc[m]["fps_range"]])
-                     + f"; start-up {statistics.median(loc['startup_seconds']):.1f} s")
+                     + f"; start-up {statistics.median(loc['startup_seconds']):.1f} s with torch, "
+                     f"{statistics.median(loc['startup_exported_seconds']):.1f} s without")
         t = result["targets"]["localize_fps"]
         lines.append(f"target: localize {t['value']:.2f} frames/s (target {t['limit']:g}: "
                      f"{'met' if t['met'] else 'MISSED'})")

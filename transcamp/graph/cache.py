@@ -30,7 +30,6 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from transcamp.errors import TransCampError
@@ -50,6 +49,7 @@ from transcamp.graph.workers import (
     worker_pool,
 )
 from transcamp.io import write_atomic_bytes, write_atomic_json, write_atomic_npz
+from transcamp.lazy_torch import torch
 from transcamp.poses import quat_angle, relative_qt
 
 PAIR_MODES = ("temporal", "retrieval", "all")

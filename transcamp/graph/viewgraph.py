@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from transcamp.errors import TransCampError
 from transcamp.graph.features import Keypoints, normalize_xy
@@ -127,7 +126,7 @@ def graph_from_keypoints(
 
 
 def collate(graphs: list[ViewGraph]) -> dict:
-    """Pad windows to the largest ``N`` -> dict of torch tensors (the model batch's graph part).
+    """Pad windows to the largest ``N`` -> dict of numpy arrays (the model batch's graph part).
 
     Keys: ``node_mask [B,N]`` bool, ``adj [B,N,N]`` float32, ``edge_mask [B,N,N]`` bool,
     ``corr [B,N,N,Kc,4]`` float32, ``corr_mask [B,N,N,Kc]`` bool, ``rel_init [B,N,N,7]`` float32,
@@ -167,4 +166,4 @@ def collate(graphs: list[ViewGraph]) -> dict:
         "rel_init": rel,
         "num_inliers": inl,
     }
-    return {k: torch.from_numpy(v) for k, v in out.items()}
+    return out

@@ -17,8 +17,8 @@ from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from transcamp import lazy_torch
 from transcamp.graph.features import Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.settings import GraphSettings
@@ -135,7 +135,8 @@ def _blas_threads(n: int) -> None:
 
 def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which ends the pool
-    torch.set_num_threads(1)  # as DataLoader workers do (torch re-creates its pool after a fork)
+    if lazy_torch.loaded():  # as DataLoader workers do (torch re-creates its pool after a fork)
+        lazy_torch.torch.set_num_threads(1)
     _blas_threads(1)  # OpenBLAS shuts its threads down before a fork: safe to set here
 
 

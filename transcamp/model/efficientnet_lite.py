@@ -25,9 +25,6 @@ LITE0_STAGES: List[Tuple[int, int, int, int, int]] = [
 ]
 BN_MOMENTUM = 0.01
 BN_EPS = 1e-3
-# the TF-Lite models take (x - 127) / 128 on 0..255 pixels
-LITE0_MEAN = (0.498, 0.498, 0.498)
-LITE0_STD = (0.502, 0.502, 0.502)
 
 
 def _bn(c: int) -> nn.BatchNorm2d:

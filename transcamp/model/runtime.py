@@ -28,14 +28,13 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
-from torch import nn
 
 from ..config import BACKBONE_RUNTIMES, cache_root
 from ..errors import TransCampError
 from ..hardware import resolve_count
 from ..io import write_atomic_bytes, write_atomic_json
-from .backbones import BACKBONES, lite0_weights_path
+from ..lazy_torch import torch
+from .weights import BACKBONES, lite0_weights_path
 
 RUNTIMES = BACKBONE_RUNTIMES
 AUTO_ORDER = ("onnxruntime", "openvino")  # fastest first, start-up included (docs/usage.md, "Speed")
@@ -62,12 +61,17 @@ def requested_runtime(requested: str | None = None) -> str:
     return os.environ.get(ENV_RUNTIME) or "auto"
 
 
-def resolve_runtime(requested: str | None, device: torch.device | str = "cpu", weights: str = "imagenet") -> str:
+def device_type(device) -> str:
+    """``cpu`` / ``cuda`` of a torch device or its name, without importing torch."""
+    return getattr(device, "type", None) or str(device).split(":")[0]
+
+
+def resolve_runtime(requested: str | None, device="cpu", weights: str = "imagenet") -> str:
     """The runtime that runs the backbone (see :func:`requested_runtime`): the fastest installed for ``auto``."""
     requested = requested_runtime(requested)
     if requested not in RUNTIMES:
         raise TransCampError(f"backbone.runtime: unknown runtime {requested!r} (choose from {', '.join(RUNTIMES)})")
-    if torch.device(device).type != "cpu" or requested == "torch":
+    if device_type(device) != "cpu" or requested == "torch":
         return "torch"
     if requested == "auto":
         if str(weights) == "random":
@@ -118,27 +122,10 @@ def export_dir() -> Path:
     return cache_root({}) / "backbones"
 
 
-class PooledBackbone(nn.Module):
-    """``images uint8 [B,H,W,3] -> pooled [B,C]``: the backbone's normalisation, then the backbone.
+def export_onnx_bytes(backbone) -> bytes:
+    """The backbone (an ``nn.Module``) as ONNX: uint8 images ``[B,H,W,3]`` -> pooled ``[B,C]`` (dynamic B, H, W)."""
+    from .backbones import PooledBackbone
 
-    The same float32 arithmetic as ``preprocess.ImageNormalizer`` (``(x / 255 - mean) / std``).
-    """
-
-    def __init__(self, backbone: nn.Module):
-        super().__init__()
-        self.backbone = backbone
-        self.register_buffer("mean", torch.tensor(np.asarray(backbone.mean, np.float64), dtype=torch.float32)
-                             .reshape(1, 3, 1, 1))
-        self.register_buffer("std", torch.tensor(np.asarray(backbone.std, np.float64), dtype=torch.float32)
-                             .reshape(1, 3, 1, 1))
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 3, 1, 2).float() / 255.0
-        return self.backbone((x - self.mean) / self.std)[0]
-
-
-def export_onnx_bytes(backbone: nn.Module) -> bytes:
-    """The backbone as ONNX: uint8 images ``[B,H,W,3]`` -> pooled ``[B,C]`` (dynamic B, H, W)."""
     net = PooledBackbone(backbone).eval()
     buf = io.BytesIO()
     try:
@@ -166,15 +153,7 @@ class RuntimeBackbone:
         data = model if isinstance(model, bytes) else Path(model).read_bytes()
         self._session = self._request = None
         if runtime == "onnxruntime":
-            import onnxruntime as ort
-
-            so = ort.SessionOptions()
-            so.intra_op_num_threads = self.threads
-            so.inter_op_num_threads = 1
-            so.log_severity_level = 3
-            # no busy-waiting between operators: the cores are shared with the feature workers
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            self._session = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+            self._session = onnx_session(data, self.threads)
         elif runtime == "openvino":
             import openvino as ov
 
@@ -192,23 +171,39 @@ class RuntimeBackbone:
         return np.array(self._request.infer({0: x})[0], dtype=np.float32, copy=True)
 
 
+def onnx_session(model: bytes | str | Path, threads: int = 1):
+    """An ONNX Runtime CPU session of ``model`` (bytes or a file) on ``threads`` threads that do not
+    busy-wait between operators (the cores are shared with the feature workers)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(model if isinstance(model, bytes) else str(model), so,
+                                providers=["CPUExecutionProvider"])
+
+
 def check_images(seed: int = 0, size: tuple[int, int] = (96, 128)) -> np.ndarray:
     """A deterministic test batch ``uint8 [2,H,W,3]`` (smooth random images)."""
     g = torch.Generator().manual_seed(seed)
     small = torch.rand(2, 3, size[0] // 8, size[1] // 8, generator=g)
-    big = nn.functional.interpolate(small, size=size, mode="bilinear", align_corners=False)
+    big = torch.nn.functional.interpolate(small, size=size, mode="bilinear", align_corners=False)
     return (big * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
 
 
-def max_difference(run: RuntimeBackbone, backbone: nn.Module) -> float:
+def max_difference(run: RuntimeBackbone, backbone) -> float:
     """Largest absolute difference of ``run``'s pooled features from PyTorch's on :func:`check_images`."""
+    from .backbones import PooledBackbone
+
     x = check_images()
     with torch.inference_mode():
         ref = PooledBackbone(backbone).eval()(torch.from_numpy(x)).numpy()
     return float(np.abs(run(x) - ref).max())
 
 
-def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable[[], nn.Module],
+def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable,
                           threads: int = 1, folder: str | Path | None = None) -> RuntimeBackbone:
     """The backbone ``name``/``weights`` in ``runtime``, from the export cache in ``folder``.
 

@@ -26,7 +26,6 @@ from tqdm import tqdm
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache
 from transcamp.io import write_atomic_text
-from transcamp.model.retrieval import RetrievalLocalizer
 from transcamp.refine.absolute import FrameResult, Query, max_shift, refine_frame, refine_from
 from transcamp.refine.cameras import distortion_of, require_intrinsics, undistorted
 from transcamp.refine.map import SceneMap
@@ -130,6 +129,8 @@ def _from_retrieved(query: Query, res: FrameResult, q_r: np.ndarray, t_r: np.nda
 def retrieved_poses(query_descriptors, train_descriptors, train_frames: Sequence) -> tuple[np.ndarray, np.ndarray]:
     """``(q [M,4], t [M,3])``: the pose of each query's nearest training frame by cosine similarity
     of global descriptors (``[M,C]`` and ``[T,C]``, e.g. the run's backbone embeddings)."""
+    from transcamp.model.retrieval import RetrievalLocalizer  # (torch: only the refine of a run loads it)
+
     train_frames = list(train_frames)
     q = np.stack([np.asarray(f.q, np.float64) for f in train_frames]) if train_frames else np.zeros((0, 4))
     t = np.stack([np.asarray(f.t, np.float64) for f in train_frames]) if train_frames else np.zeros((0, 3))

@@ -1,0 +1,112 @@
+"""`transcamp localize` from a run's cached ONNX export: same poses as PyTorch, no torch imported."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import tiny_run
+
+from transcamp import exported
+from transcamp.config import load_config
+from transcamp.localize import localize
+from transcamp.posefile import read_poses
+
+pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, synth_scene) -> Path:
+    return tiny_run(tmp_path_factory, synth_scene)
+
+
+@pytest.fixture(scope="module")
+def query_folder(tmp_path_factory, synth_scene) -> Path:
+    folder = tmp_path_factory.mktemp("exported-query")
+    for src in sorted((synth_scene / "seq-03").glob("*.color.png"))[:8]:
+        shutil.copy(src, folder / src.name)
+    return folder
+
+
+def test_why_not_names_each_reason(monkeypatch):
+    cfg = load_config("synth", ["data.root=/x", "model.anchor=none"])
+    assert exported.why_not(cfg, "cpu") is None
+    changed = [("model", "variant", "retrieval", "retrieval"), ("backbone", "freeze", "partial", "fine-tuned"),
+               ("model", "anchor", "retrieval", "anchors"), ("backbone", "runtime", "torch", "runtime is torch"),
+               ("backbone", "weights", "random", "random weights")]
+    for section, key, value, reason in changed:
+        other = {**cfg, section: {**cfg[section], key: value}}
+        assert reason in exported.why_not(other, "cpu")
+    assert "PyTorch off the CPU" in exported.why_not(cfg, "cuda")
+    assert exported.why_not(cfg, "cpu", refine=True) == "--refine"
+    assert "correction" in exported.why_not(cfg, "cpu", correction={"scale": 0.5, "threshold": None})
+    assert exported.why_not(cfg, "cpu", correction={"scale": None, "threshold": None}) is None
+    monkeypatch.setenv("TRANSCAMP_RUNTIME", "torch")
+    assert "runtime is torch" in exported.why_not(cfg, "cpu")
+    monkeypatch.delenv("TRANSCAMP_RUNTIME")
+    monkeypatch.setattr(exported, "installed", lambda runtime: False)
+    assert exported.why_not(cfg, "cpu") == "onnxruntime is not installed"
+
+
+def test_export_key_follows_the_run_files(run_dir, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    assert exported.network_path(copy) == exported.network_path(run_dir)
+    with open(copy / "normalizer.json", "a", encoding="utf-8") as fh:
+        fh.write("\n")
+    assert exported.network_path(copy) != exported.network_path(run_dir)
+
+
+def test_first_localize_exports_and_every_localize_gives_pytorch_s_poses(run_dir, query_folder, tmp_path,
+                                                                         monkeypatch, capsys):
+    path = exported.network_path(run_dir)
+    path.unlink(missing_ok=True)
+    monkeypatch.setenv("TRANSCAMP_RUNTIME", "torch")  # everything in PyTorch: the reference
+    ref = localize(run_dir, query_folder, tmp_path / "torch.txt", sequential=True, device="cpu", progress=False)
+    assert not path.exists()
+    monkeypatch.delenv("TRANSCAMP_RUNTIME")
+    first = localize(run_dir, query_folder, tmp_path / "first.txt", sequential=True, device="cpu", progress=False)
+    assert path.is_file() and "exported the network" in capsys.readouterr().err
+    assert exported.load_exported_run(run_dir, "cpu") is not None
+    again = localize(run_dir, query_folder, tmp_path / "again.txt", sequential=True, device="cpu", progress=False)
+    assert np.array_equal(first.q, again.q) and np.array_equal(first.t, again.t)
+    scale = float(np.abs(ref.t).max())
+    np.testing.assert_allclose(again.t, ref.t, atol=1e-4 * max(scale, 1.0))
+    np.testing.assert_allclose(again.q, ref.q, atol=1e-4)
+    assert read_poses(tmp_path / "again.txt").names == read_poses(tmp_path / "torch.txt").names
+    assert np.array_equal(again.no_edge, ref.no_edge)
+
+
+def test_a_damaged_export_is_written_again(run_dir, query_folder, tmp_path):
+    path = exported.network_path(run_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"not onnx")
+    assert exported.load_exported_run(run_dir, "cpu") is None
+    localize(run_dir, query_folder, tmp_path / "p.txt", sequential=True, device="cpu", progress=False)
+    assert exported.load_exported_run(run_dir, "cpu") is not None
+
+
+def test_the_command_never_imports_torch_once_exported(run_dir, query_folder, tmp_path):
+    """A fresh process: the first localize exports (torch loaded), the second one loads no torch."""
+    env = {**os.environ, "TRANSCAMP_CACHE": str(tmp_path / "cache")}
+    backbones = Path(os.environ.get("TRANSCAMP_CACHE") or Path.home() / ".cache" / "transcamp") / "backbones"
+    if backbones.is_dir():  # the backbone's export, made once per machine
+        (tmp_path / "cache").mkdir()
+        (tmp_path / "cache" / "backbones").symlink_to(backbones)
+    code = ("import sys; from transcamp import cli; rc = cli.main(sys.argv[1:]); "
+            "print('torch loaded:', type(sys.modules.get('torch')).__name__ == 'module')")
+    args = ["localize", "--checkpoint", str(run_dir), "--images", str(query_folder), "--sequential", "--quiet",
+            "--device", "cpu"]
+    outs = []
+    for k in range(2):
+        res = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / f"{k}.txt")], env=env,
+                             capture_output=True, text=True, check=True)
+        outs.append(res.stdout)
+    assert "torch loaded: True" in outs[0] and "torch loaded: False" in outs[1]
+    a, b = read_poses(tmp_path / "0.txt"), read_poses(tmp_path / "1.txt")
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.t, b.t)

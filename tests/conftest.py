@@ -32,16 +32,23 @@ def _one_torch_thread():
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _network_exports(tmp_path_factory):
-    """Network exports that `transcamp localize` caches (transcamp.exported) go to a folder of the
-    session, not the user's cache: every tiny run of the suite is new."""
-    import transcamp.exported
+def _session_cache(tmp_path_factory):
+    """``$TRANSCAMP_CACHE`` of the session (and of the commands it starts): what the suite caches
+    by default (network exports of its tiny runs: transcamp.exported) stays out of the user's
+    cache, except the backbone exports, made once per machine and linked in."""
+    import os
 
-    folder = tmp_path_factory.mktemp("networks")
-    before = transcamp.exported.networks_dir
-    transcamp.exported.networks_dir = lambda: folder
-    yield folder
-    transcamp.exported.networks_dir = before
+    user = Path(os.environ.get("TRANSCAMP_CACHE") or Path.home() / ".cache" / "transcamp").expanduser()
+    (user / "backbones").mkdir(parents=True, exist_ok=True)
+    cache = tmp_path_factory.mktemp("cache")
+    (cache / "backbones").symlink_to(user / "backbones", target_is_directory=True)
+    before = os.environ.get("TRANSCAMP_CACHE")
+    os.environ["TRANSCAMP_CACHE"] = str(cache)
+    yield cache
+    if before is None:
+        os.environ.pop("TRANSCAMP_CACHE", None)
+    else:
+        os.environ["TRANSCAMP_CACHE"] = before
 
 
 @pytest.fixture(scope="session")

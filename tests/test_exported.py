@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -93,18 +92,14 @@ def test_a_damaged_export_is_written_again(run_dir, query_folder, tmp_path):
 
 def test_the_command_never_imports_torch_once_exported(run_dir, query_folder, tmp_path):
     """A fresh process: the first localize exports (torch loaded), the second one loads no torch."""
-    env = {**os.environ, "TRANSCAMP_CACHE": str(tmp_path / "cache")}
-    backbones = Path(os.environ.get("TRANSCAMP_CACHE") or Path.home() / ".cache" / "transcamp") / "backbones"
-    if backbones.is_dir():  # the backbone's export, made once per machine
-        (tmp_path / "cache").mkdir()
-        (tmp_path / "cache" / "backbones").symlink_to(backbones)
+    exported.network_path(run_dir).unlink(missing_ok=True)
     code = ("import sys; from transcamp import cli; rc = cli.main(sys.argv[1:]); "
             "print('torch loaded:', type(sys.modules.get('torch')).__name__ == 'module')")
     args = ["localize", "--checkpoint", str(run_dir), "--images", str(query_folder), "--sequential", "--quiet",
             "--device", "cpu"]
     outs = []
     for k in range(2):
-        res = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / f"{k}.txt")], env=env,
+        res = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / f"{k}.txt")],
                              capture_output=True, text=True, check=True)
         outs.append(res.stdout)
     assert "torch loaded: True" in outs[0] and "torch loaded: False" in outs[1]

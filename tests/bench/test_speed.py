@@ -11,6 +11,7 @@ import torch
 from transcamp.bench import refine_speed, speed
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
+from transcamp.exported import network_path
 from transcamp.model import runtime as rt
 
 STAGES = ("backbone", "features", "matching", "graph_construction", "posenet", "transcamp",
@@ -65,6 +66,8 @@ def test_localize_is_timed_as_a_whole_process(tmp_path):
     loc = speed.measure_localize(run_dir, scene, 3, repeats=1, modes=("sequential",), progress=False)
     assert loc["frames"] == 3 and len(loc["sequential"]["seconds"]) == 1 and loc["sequential"]["fps"] > 0
     assert loc["startup_seconds"][0] > 0 and "localize --checkpoint" in loc["command"]
+    assert loc["startup_exported_seconds"][0] > 0 and loc["first_run_seconds"] > 0
+    assert loc["network"].startswith("ONNX Runtime") and not network_path(run_dir).exists()  # removed after
     assert "unordered" not in loc
     result = {"device": "cpu", "device_name": "x", "torch_threads": 1, "image_size": [160, 120], "windows": {},
               "targets": {"window": 2, "graph_temporal_overhead": {"value": 0.1, "limit": 0.15, "met": True},

@@ -36,7 +36,7 @@ def test_why_not_names_each_reason(monkeypatch):
     cfg = load_config("synth", ["data.root=/x", "model.anchor=none"])
     assert exported.why_not(cfg, "cpu") is None
     changed = [("model", "variant", "retrieval", "retrieval"), ("backbone", "freeze", "partial", "fine-tuned"),
-               ("model", "anchor", "retrieval", "anchors"), ("backbone", "runtime", "torch", "runtime is torch"),
+               ("backbone", "runtime", "torch", "runtime is torch"),
                ("backbone", "weights", "random", "random weights")]
     for section, key, value, reason in changed:
         other = {**cfg, section: {**cfg[section], key: value}}
@@ -105,3 +105,30 @@ def test_the_command_never_imports_torch_once_exported(run_dir, query_folder, tm
     assert "torch loaded: True" in outs[0] and "torch loaded: False" in outs[1]
     a, b = read_poses(tmp_path / "0.txt"), read_poses(tmp_path / "1.txt")
     assert np.array_equal(a.q, b.q) and np.array_equal(a.t, b.t)
+
+
+def test_an_anchored_run_matches_its_anchors_from_the_exported_bank(tmp_path_factory, synth_scene, query_folder,
+                                                                     tmp_path, monkeypatch):
+    """A network that matches its anchors: the bank is written beside the export, retrieval in
+    numpy picks PyTorch's anchors, and the poses are PyTorch's."""
+    import torch
+
+    from transcamp.runs import load_run
+
+    run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
+                       "model.anchor_geometry=true", "model.anchor_votes=3", "train.anchor_exclude=1",
+                       label="exported-anchors")
+    monkeypatch.setenv("TRANSCAMP_RUNTIME", "torch")
+    ref = localize(run_dir, query_folder, tmp_path / "torch.txt", sequential=True, device="cpu", progress=False)
+    monkeypatch.delenv("TRANSCAMP_RUNTIME")
+    got = localize(run_dir, query_folder, tmp_path / "onnx.txt", sequential=True, device="cpu", progress=False)
+    path = exported.network_path(run_dir)
+    assert exported.bank_path(path).is_file()
+    run, net = exported.load_exported_run(run_dir, "cpu"), load_run(run_dir).model
+    assert run.model.anchor_geometry and run.model.anchors_per_node() == net.anchors_per_node() == 3
+    x = torch.randn(6, net.anchor_feat.shape[1], generator=torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(run.model.nearest_anchors(x.numpy(), 3), net.nearest_anchors(x, 3).numpy())
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-4 * max(float(np.abs(ref.t).max()), 1.0))
+    np.testing.assert_allclose(got.q, ref.q, atol=1e-4)
+    exported.bank_path(path).unlink()  # an export without its bank is made again
+    assert exported.load_exported_run(run_dir, "cpu") is None

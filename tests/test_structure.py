@@ -97,7 +97,8 @@ DEFERRED = {"transcamp.localize": {"transcamp.datasets", "transcamp.embeddings",
                                    "transcamp.refine.runs", "transcamp.runs"},
             "transcamp.embeddings": {"transcamp.model.backbones"},
             "transcamp.model.runtime": {"transcamp.model.backbones"},
-            "transcamp.refine.pipeline": {"transcamp.model.retrieval"}}
+            "transcamp.refine.pipeline": {"transcamp.model.retrieval"},
+            "transcamp.runs": {"transcamp.model.build"}}
 
 
 def test_package_imports_are_at_module_top():

@@ -28,7 +28,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from transcamp.batch import NO_GEOMETRY
 from transcamp.config import DEFAULTS
@@ -36,6 +35,7 @@ from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.io import dataset_cache_dir
+from transcamp.lazy_torch import torch
 from transcamp.windows import sequence_groups
 
 GEOMETRY_DIM = 8
@@ -157,9 +157,9 @@ def training_geometry(part, cache_root, graph_cfg: dict, progress: bool = True) 
     return _match_pairs(part.train, part.train, part.anchors, cache_root, graph_cfg, progress)
 
 
-def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_frames: Sequence | None,
+def query_anchors(model, frames: Sequence, descriptors, anchor_frames: Sequence | None,
                   cache_root, graph_cfg: dict, progress: bool = False,
-                  anchor_cache_root=None, persist: bool = True) -> tuple[torch.Tensor, torch.Tensor] | None:
+                  anchor_cache_root=None, persist: bool = True) -> tuple | None:
     """Anchors of ``frames`` for :func:`transcamp.predict.predict_frames` (``anchors=``), or None when
     the model retrieves its own (no ``model.anchor_geometry``).
 
@@ -178,8 +178,12 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
         got = "none" if anchor_frames is None else len(anchor_frames)
         raise TransCampError(f"this run's anchors are matched with its training images: expected its "
                              f"{model.anchor_feat.shape[0]} training frames, got {got}")
-    desc = descriptors if descriptors.dim() == 2 else descriptors[0]
-    index = model.nearest_anchors(desc.to(model.anchor_feat.device), model.anchors_per_node()).cpu()
+    desc = descriptors if descriptors.ndim == 2 else descriptors[0]
+    arrays = getattr(model, "takes_arrays", False)
+    if arrays:
+        index = model.nearest_anchors(np.asarray(desc), model.anchors_per_node())
+    else:
+        index = model.nearest_anchors(desc.to(model.anchor_feat.device), model.anchors_per_node()).cpu().numpy()
     nodes = list(frames)
     folder = dataset_cache_dir(Path("."), nodes)  # (only compared: which dataset the frames come from)
     sources = []
@@ -190,5 +194,5 @@ def query_anchors(model, frames: Sequence, descriptors: torch.Tensor, anchor_fra
         if anchor_cache_root is not None:
             own = graph_cache_dir(anchor_frames, anchor_cache_root)
             sources.append((own, [(f.name, f.name) for f in anchor_frames]))
-    geometry = _match_pairs(nodes, anchor_frames, index.numpy(), cache_root, graph_cfg, progress, sources, persist)
-    return index, torch.as_tensor(geometry)
+    geometry = _match_pairs(nodes, anchor_frames, index, cache_root, graph_cfg, progress, sources, persist)
+    return (index, geometry) if arrays else (torch.as_tensor(index), torch.as_tensor(geometry))

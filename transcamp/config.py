@@ -173,6 +173,21 @@ def window_size(cfg: dict) -> int:
     return 1 if not needs_graph(cfg["model"]["variant"]) else int(cfg["graph"]["window"])
 
 
+def check_correction(scale: float, threshold: float, scale_key: str, threshold_key: str,
+                     regressed: bool = False) -> None:
+    """The ranges of ``correction_scale`` and ``correction_threshold``, the error naming the key
+    they came from (a config's, or ``eval``/``localize``'s option); ``regressed``: the model
+    regresses its centre (``anchor_translation: regressed``), so a threshold has nothing to act on."""
+    if not 0.0 <= scale <= 1.0:
+        raise TransCampError(f"{scale_key} must be in [0, 1] (0: the anchors' start alone, 1: the correction as "
+                             f"trained), got {scale}")
+    if not threshold >= 0.0:
+        raise TransCampError(f"{threshold_key} must be >= 0 (normalised translation units; 0: off), got {threshold}")
+    if regressed and threshold > 0.0:
+        raise TransCampError(f"{threshold_key} needs model.anchor_translation: start (it thresholds the size of the "
+                             "start's shift; a model that regresses its centre has no start)")
+
+
 class RunSettings:
     """What a trained run's config says about prediction, for any object with the run's
     ``config`` and ``variant`` (``runs.Run``, and ``exported.ExportedRun`` without torch)."""

@@ -37,7 +37,8 @@ from torch import nn
 
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
-from transcamp.exported import network_path
+from transcamp.exported import bank_path, network_path
+from transcamp.io import write_atomic_npy
 from transcamp.model import build_backbone
 from transcamp.poses import quat_to_matrix
 from transcamp.preprocess import ImageNormalizer
@@ -462,11 +463,14 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bo
 
 def cache_network(run) -> Path:
     """Write the ONNX export of a loaded run (on the CPU) where ``exported.network_path`` looks for
-    it, checked against PyTorch; written to a temporary name first, so a reader never sees half a file."""
+    it, checked against PyTorch, with the anchor bank of a network that matches its anchors;
+    written to a temporary name first, so a reader never sees half a file."""
     path = network_path(run.run_dir)
     part = path.with_name(f"{path.stem}.{os.getpid()}.part.onnx")
     try:
         export_loaded(run, "onnx", part)
+        if model_uses_anchors(run.model):  # the bank the anchors are retrieved from, before the export itself
+            write_atomic_npy(bank_path(path), run.model.anchor_feat.detach().cpu().numpy().astype(np.float32))
         os.replace(part, path)
     finally:
         part.unlink(missing_ok=True)

@@ -13,26 +13,31 @@ The export is cached as ``CACHE/networks/<key>.onnx`` (``CACHE`` = ``$TRANSCAMP_
 writes it (``export.cache_network``, checked against PyTorch to ``export.ATOL``) and already
 predicts through it, so every localize of a run gives the same poses; later ones skip torch.
 
+A network that matches its anchors (``model.anchor_geometry``) gets its anchor bank (the
+training frames' features) written beside the export (``<key>.bank.npy``), so that the anchors
+are retrieved and matched without torch as well (``anchors.query_anchors``).
+
 Localize runs the network in PyTorch instead (:func:`why_not`) on a GPU, for a fine-tuned
-backbone, for a network with anchors, for the retrieval baseline, with ``--refine`` or a
-``--correction-*`` option, when the backbone runtime is not ONNX Runtime, or when onnxruntime is
-not installed. ``TRANSCAMP_RUNTIME=torch`` keeps everything in PyTorch.
+backbone, for the retrieval baseline, with ``--refine`` or a ``--correction-*`` option, when the
+backbone runtime is not ONNX Runtime, or when onnxruntime is not installed.
+``TRANSCAMP_RUNTIME=torch`` keeps everything in PyTorch.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from transcamp.config import RunSettings, cache_root, fine_tunes, uses_anchors
+from transcamp.config import cache_root, fine_tunes
 from transcamp.errors import TransCampError
 from transcamp.hardware import surely_cpu
 from transcamp.model.runtime import installed, onnx_session, requested_runtime
+from transcamp.preprocess import PoseNormalizer
+from transcamp.runs import Run
 
 EXPORT_VERSION = 1
 RUN_FILES = ("checkpoint.pt", "config.yaml", "normalizer.json")
@@ -53,6 +58,11 @@ def network_path(run_dir: str | Path) -> Path:
     return networks_dir() / f"{h.hexdigest()[:20]}.onnx"
 
 
+def bank_path(path: Path) -> Path:
+    """The anchor bank written beside the export ``path`` (features ``[M,C]`` of the training frames)."""
+    return path.with_name(f"{path.stem}.bank.npy")
+
+
 def read_run_config(run_dir: str | Path) -> dict | None:
     """A run's ``config.yaml`` (None when it cannot be read: the full loader then says why)."""
     try:
@@ -66,7 +76,6 @@ def why_not(cfg: dict, device: str = "auto", refine: bool = False, correction: d
     """Why a run with config ``cfg`` cannot predict from its ONNX export here; None when it can."""
     try:
         variant, backbone = cfg["model"]["variant"], cfg["backbone"]
-        anchor = cfg["model"].get("anchor", "none")
     except (KeyError, TypeError):
         return "its config.yaml is not a run config"
     if not surely_cpu(device):
@@ -75,8 +84,6 @@ def why_not(cfg: dict, device: str = "auto", refine: bool = False, correction: d
         return "the retrieval baseline has no network"
     if fine_tunes(cfg):
         return "the run fine-tuned its backbone"
-    if uses_anchors(anchor, variant):
-        return "the network starts from anchors"
     if refine:
         return "--refine"
     if correction and any(v is not None for v in correction.values()):
@@ -94,7 +101,9 @@ class ExportedLocalizer:
     """The run's exported network as a localizer of ``predict.predict_frames`` (numpy in and out).
 
     Returns ``q [B,N,4]``, ``t_world [B,N,3]`` (world units: the export holds the normaliser) and
-    ``attention [B,N,N]``.
+    ``attention [B,N,N]``. For a network that matches its anchors it also answers what
+    ``anchors.query_anchors`` asks of a model: ``anchor_geometry``, ``anchor_feat`` (the bank),
+    ``anchors_per_node()`` and ``nearest_anchors()``.
     """
 
     takes_arrays = True
@@ -108,12 +117,30 @@ class ExportedLocalizer:
             raise TransCampError(f"{self.path}: not a transcamp network export (no 'transcamp' metadata)")
         self.meta = json.loads(meta)
         self.inputs = [i.name for i in self._session.get_inputs()]
+        self.anchor_geometry = "anchor_index" in self.inputs
+        self.anchor_feat = None
+        if self.anchor_geometry:
+            self.anchor_feat = np.load(bank_path(self.path), allow_pickle=False)
+            if self.anchor_feat.shape[0] != self.meta["anchors"]["bank"]:
+                raise TransCampError(f"{bank_path(self.path)}: {self.anchor_feat.shape[0]} anchors, the export "
+                                     f"has {self.meta['anchors']['bank']}")
 
     def eval(self) -> ExportedLocalizer:
         return self
 
     def train(self, mode: bool = True) -> ExportedLocalizer:
         return self
+
+    def anchors_per_node(self) -> int:
+        return int(self.meta["anchors"]["per_node"])
+
+    def nearest_anchors(self, x: np.ndarray, k: int = 1) -> np.ndarray:
+        """``TransCamP.nearest_anchors`` in numpy: ``[M,C] -> [M,k]`` bank indices by cosine, best first."""
+        def unit(a):
+            return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+
+        sim = unit(np.asarray(x, np.float32)) @ unit(self.anchor_feat).T
+        return np.argsort(-sim, axis=-1, kind="stable")[..., :min(k, self.anchor_feat.shape[0])]
 
     def __call__(self, batch: dict) -> dict:
         feed = {}
@@ -125,38 +152,17 @@ class ExportedLocalizer:
         return {"q": q, "t_world": t, "attention": attention}
 
 
-@dataclass
-class ExportedRun(RunSettings):
-    """What ``transcamp localize`` reads of a run when it predicts from the export (``runs.Run``'s
-    interface there: no normaliser, images or anchors needed)."""
-
-    run_dir: Path
-    config: dict
-    variant: str
-    step: int
-    model: ExportedLocalizer
-    normalizer = None
-
-    def set_correction(self, scale=None, threshold=None) -> dict:
-        return {}  # (runs with anchors, the only ones that take a correction, predict in PyTorch)
-
-    def image_source(self):
-        return None
-
-    def anchors(self, *args, **kwargs):
-        return None
-
-
 def load_exported_run(run_dir: Path, device: str = "auto", refine: bool = False,
-                      correction: dict | None = None) -> ExportedRun | None:
-    """The run in ``run_dir`` predicting from its cached export, or None: no export cached yet, or
-    one of :func:`why_not`'s reasons (the caller then loads the run in PyTorch)."""
+                      correction: dict | None = None) -> Run | None:
+    """The run in ``run_dir`` (a ``runs.Run``) whose model is its cached export, or None: no export
+    cached yet, or one of :func:`why_not`'s reasons (the caller then loads the run in PyTorch)."""
     cfg = read_run_config(run_dir)
     if cfg is None or why_not(cfg, device, refine, correction) is not None:
         return None
     try:
         path = network_path(run_dir)
-    except OSError:
+        normalizer = PoseNormalizer.from_dict(json.loads((Path(run_dir) / "normalizer.json").read_text()))
+    except (OSError, ValueError, TransCampError):
         return None
     if not path.is_file():
         return None
@@ -164,4 +170,5 @@ def load_exported_run(run_dir: Path, device: str = "auto", refine: bool = False,
         model = ExportedLocalizer(path, int((cfg.get("train") or {}).get("threads") or 1))
     except Exception:  # noqa: BLE001 - an unreadable cached export is written again by the PyTorch path
         return None
-    return ExportedRun(Path(run_dir), cfg, model.meta["variant"], int(model.meta["step"]), model)
+    meta = model.meta
+    return Run(Path(run_dir), model, cfg, [normalizer], meta["variant"], int(meta["step"]), int(meta["feature_dim"]))

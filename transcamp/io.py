@@ -61,6 +61,12 @@ def write_atomic_npz(path: str | Path, **arrays) -> Path:
     return write_atomic_bytes(path, buf.getvalue())
 
 
+def write_atomic_npy(path: str | Path, array: np.ndarray) -> Path:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return write_atomic_bytes(path, buf.getvalue())
+
+
 def write_atomic_torch(path: str | Path, obj: Any) -> Path:
     """``torch.save`` of ``obj`` (tensors and plain data only, see ``runs``) written atomically."""
     import torch  # (on use: readers and `transcamp localize`'s early features must not wait for torch)

@@ -96,9 +96,11 @@ def quat_multiply_tensor(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 quat_multiply = _numpy_compatible(quat_multiply_tensor)
 
 
-@_numpy_compatible
-def quat_inverse(q: torch.Tensor) -> torch.Tensor:
-    """Inverse quaternion (conjugate divided by the squared norm)."""
+def quat_inverse(q):
+    """Inverse quaternion (conjugate divided by the squared norm); torch or numpy."""
+    xp, q = _array_module(q)
+    if xp is np:
+        return q * np.array([1.0, -1.0, -1.0, -1.0]) / np.maximum((q * q).sum(-1, keepdims=True), _EPS)
     conj = q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
     return conj / (q * q).sum(-1, keepdim=True).clamp_min(_EPS)
 
@@ -294,13 +296,14 @@ intersect_rays = _numpy_compatible(intersect_rays_tensor)
 # --------------------------------------------------------------------------- matrices
 
 
-@_numpy_compatible
-def orthonormalize(R: torch.Tensor) -> torch.Tensor:
-    """Nearest rotation matrix (SVD projection onto SO(3)); for slightly drifted file matrices."""
-    U, _, Vh = torch.linalg.svd(R)
-    d = torch.sign(torch.linalg.det(U @ Vh))
-    D = torch.diag_embed(torch.stack((torch.ones_like(d), torch.ones_like(d), d), -1))
-    return U @ D @ Vh
+def orthonormalize(R):
+    """Nearest rotation matrix (SVD projection onto SO(3)); for slightly drifted file matrices; torch
+    or numpy (the readers call it once per pose file, in numpy)."""
+    xp, R = _array_module(R)
+    U, _, Vh = xp.linalg.svd(R)
+    d = xp.sign(xp.linalg.det(U @ Vh))
+    one = xp.ones_like(d)
+    return (U * xp.stack((one, one, d), -1)[..., None, :]) @ Vh  # U @ diag(1, 1, d) @ Vh
 
 
 @_numpy_compatible
@@ -321,9 +324,12 @@ def matrix_to_qt(T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return matrix_to_quat(T[..., :3, :3]), T[..., :3, 3].clone()
 
 
-@_numpy_compatible
-def is_rotation(R: torch.Tensor, tol: float = 1e-3) -> torch.Tensor:
-    """Whether each ``[..., 3, 3]`` matrix is a rotation to ``tol`` (orthonormal, det +1)."""
+def is_rotation(R, tol: float = 1e-3):
+    """Whether each ``[..., 3, 3]`` matrix is a rotation to ``tol`` (orthonormal, det +1); torch or numpy."""
+    xp, R = _array_module(R)
+    if xp is np:
+        ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max((-1, -2)) < tol
+        return ortho & (np.abs(np.linalg.det(R) - 1) < tol)
     eye = torch.eye(3, dtype=R.dtype, device=R.device)
     ortho = (R.transpose(-1, -2) @ R - eye).abs().amax((-1, -2)) < tol
     return ortho & ((torch.linalg.det(R) - 1).abs() < tol)

@@ -15,19 +15,17 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 import yaml
 
 from transcamp.anchors import query_anchors
-from transcamp.config import RunSettings, cache_root, data_sections
+from transcamp.config import RunSettings, cache_root, check_correction, data_sections
 from transcamp.data import embed, image_source
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
-from transcamp.model.build import model_from_checkpoint
-from transcamp.model.network import check_correction
+from transcamp.lazy_torch import torch
 from transcamp.predict import inference_windows, predict_frames
 from transcamp.preprocess import PoseNormalizer
 
@@ -227,6 +225,8 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", option: st
     threads = (config.get("train") or {}).get("threads")
     if threads:
         torch.set_num_threads(int(threads))  # the run's CPU thread count also serves eval and localize
+    from transcamp.model.build import model_from_checkpoint  # (torch: runs.py itself loads without it)
+
     try:
         model = model_from_checkpoint(ckpt, device)
     except (KeyError, RuntimeError, TypeError) as exc:

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import NETWORK_VARIANTS, uses_anchors
+from ..config import NETWORK_VARIANTS, check_correction, uses_anchors
 from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
@@ -477,21 +477,6 @@ class TransCamP(nn.Module):
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)
         return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
-
-
-def check_correction(scale: float, threshold: float, scale_key: str, threshold_key: str,
-                     regressed: bool = False) -> None:
-    """The ranges of ``correction_scale`` and ``correction_threshold``, the error naming the key
-    they came from (a config's, or ``eval``/``localize``'s option); ``regressed``: the model
-    regresses its centre (``anchor_translation: regressed``), so a threshold has nothing to act on."""
-    if not 0.0 <= scale <= 1.0:
-        raise TransCampError(f"{scale_key} must be in [0, 1] (0: the anchors' start alone, 1: the correction as "
-                             f"trained), got {scale}")
-    if not threshold >= 0.0:
-        raise TransCampError(f"{threshold_key} must be >= 0 (normalised translation units; 0: off), got {threshold}")
-    if regressed and threshold > 0.0:
-        raise TransCampError(f"{threshold_key} needs model.anchor_translation: start (it thresholds the size of the "
-                             "start's shift; a model that regresses its centre has no start)")
 
 
 def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:

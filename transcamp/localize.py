@@ -224,7 +224,7 @@ def export_for_later(P: SimpleNamespace, run, device: str, refine, correction: d
     except (TransCampError, OSError) as exc:
         print(f"transcamp localize: warning: the network stays in PyTorch: {exc}", file=sys.stderr)
         return run
-    print(f"transcamp localize: exported the network to {path}; later runs of this run skip PyTorch",
+    print(f"transcamp localize: exported the network to {path}; later localizes of this run skip PyTorch",
           file=sys.stderr)
     return exported_run(run.run_dir, device, refine, correction) or run
 

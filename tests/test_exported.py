@@ -61,8 +61,10 @@ def test_export_key_follows_the_run_files(run_dir, tmp_path):
     assert exported.network_path(copy) != exported.network_path(run_dir)
 
 
-def test_first_localize_exports_and_every_localize_gives_pytorch_s_poses(run_dir, query_folder, tmp_path,
-                                                                         monkeypatch, capsys):
+@pytest.mark.parametrize("variant", ["transcamp", "posenet"])
+def test_first_localize_exports_and_every_localize_gives_pytorch_s_poses(variant, tmp_path_factory, synth_scene,
+                                                                         query_folder, tmp_path, monkeypatch, capsys):
+    run_dir = tiny_run(tmp_path_factory, synth_scene, variant)
     path = exported.network_path(run_dir)
     path.unlink(missing_ok=True)
     monkeypatch.setenv("TRANSCAMP_RUNTIME", "torch")  # everything in PyTorch: the reference

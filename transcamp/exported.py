@@ -39,7 +39,7 @@ from transcamp.model.runtime import installed, onnx_session, requested_runtime
 from transcamp.preprocess import PoseNormalizer
 from transcamp.runs import Run
 
-EXPORT_VERSION = 1
+EXPORT_VERSION = 1  # part of the cache key: bump when export.ExportedNetwork's inputs or outputs change
 RUN_FILES = ("checkpoint.pt", "config.yaml", "normalizer.json")
 
 

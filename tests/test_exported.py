@@ -134,3 +134,54 @@ def test_an_anchored_run_matches_its_anchors_from_the_exported_bank(tmp_path_fac
     np.testing.assert_allclose(got.q, ref.q, atol=1e-4)
     exported.bank_path(path).unlink()  # an export without its bank is made again
     assert exported.load_exported_run(run_dir, "cpu") is None
+
+
+def test_window_of_one_and_a_device_not_surely_the_cpu(run_dir, query_folder, tmp_path, monkeypatch, capsys):
+    """Windows of one frame (graphs of isolated nodes, one correspondence slot) run in the export,
+    and where ``--device auto`` cannot be told to be the CPU without torch, a cached export is still
+    used once torch has resolved it (not written again)."""
+    import transcamp.export
+
+    monkeypatch.setenv("TRANSCAMP_RUNTIME", "torch")
+    ref = localize(run_dir, query_folder, tmp_path / "torch.txt", sequential=True, window=1, device="cpu",
+                   progress=False)
+    monkeypatch.delenv("TRANSCAMP_RUNTIME")
+    got = localize(run_dir, query_folder, tmp_path / "onnx.txt", sequential=True, window=1, device="cpu",
+                   progress=False)
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-4 * max(float(np.abs(ref.t).max()), 1.0))
+    assert exported.network_path(run_dir).is_file()
+    capsys.readouterr()
+    def cache_network(*args, **kwargs):
+        pytest.fail("exported again")
+
+    monkeypatch.setattr(exported, "surely_cpu", lambda device: device == "cpu")
+    monkeypatch.setattr(transcamp.export, "cache_network", cache_network)
+    again = localize(run_dir, query_folder, tmp_path / "auto.txt", sequential=True, window=1, device="auto",
+                     progress=False)
+    err = capsys.readouterr().err
+    assert np.array_equal(again.t, got.t) and "exported" not in err and "warning" not in err
+
+
+def test_a_failed_export_warns_and_keeps_pytorch(run_dir, query_folder, tmp_path, monkeypatch, capsys):
+    import transcamp.export
+
+    exported.network_path(run_dir).unlink(missing_ok=True)
+
+    def cache_network(*args, **kwargs):
+        raise RuntimeError("no kernel for this op")
+
+    monkeypatch.setattr(transcamp.export, "cache_network", cache_network)
+    result = localize(run_dir, query_folder, tmp_path / "p.txt", sequential=True, device="cpu", progress=False)
+    assert np.isfinite(result.t).all() and not exported.network_path(run_dir).exists()
+    assert "stays in PyTorch: RuntimeError: no kernel for this op" in capsys.readouterr().err
+
+
+def test_an_export_is_not_cached_under_a_key_its_run_no_longer_has(run_dir, tmp_path):
+    from transcamp.errors import TransCampError
+    from transcamp.export import cache_network
+    from transcamp.runs import load_run
+
+    stale = exported.networks_dir() / "stale-key.onnx"
+    with pytest.raises(TransCampError, match="changed while it was exported"):
+        cache_network(load_run(run_dir), stale)
+    assert not stale.exists() and not list(stale.parent.glob("stale-key*"))

@@ -461,14 +461,18 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bo
     return export_loaded(load_run(run_dir, "cpu"), fmt, out, with_backbone, check, image_size, opset)
 
 
-def cache_network(run) -> Path:
+def cache_network(run, path: Path | None = None) -> Path:
     """Write the ONNX export of a loaded run (on the CPU) where ``exported.network_path`` looks for
     it, checked against PyTorch, with the anchor bank of a network that matches its anchors;
-    written to a temporary name first, so a reader never sees half a file."""
-    path = network_path(run.run_dir)
+    written to a temporary name first, so a reader never sees half a file. ``path``: that place as
+    computed before the run was loaded; where the run's files changed since (a run still
+    training), nothing is cached, so that no export is kept under another checkpoint's key."""
+    path = network_path(run.run_dir) if path is None else Path(path)
     part = path.with_name(f"{path.stem}.{os.getpid()}.part.onnx")
     try:
         export_loaded(run, "onnx", part)
+        if network_path(run.run_dir) != path:
+            raise TransCampError(f"{run.run_dir}: the run's files changed while it was exported; not cached")
         if model_uses_anchors(run.model):  # the bank the anchors are retrieved from, before the export itself
             write_atomic_npy(bank_path(path), run.model.anchor_feat.detach().cpu().numpy().astype(np.float32))
         os.replace(part, path)

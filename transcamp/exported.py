@@ -41,6 +41,7 @@ from transcamp.runs import Run
 
 EXPORT_VERSION = 1  # part of the cache key: bump when export.ExportedNetwork's inputs or outputs change
 RUN_FILES = ("checkpoint.pt", "config.yaml", "normalizer.json")
+ONNX_DTYPES = {"tensor(float)": np.float32, "tensor(int64)": np.int64, "tensor(bool)": np.bool_}
 
 
 def networks_dir() -> Path:
@@ -74,10 +75,10 @@ def read_run_config(run_dir: str | Path) -> dict | None:
 
 def why_not(cfg: dict, device: str = "auto", refine: bool = False, correction: dict | None = None) -> str | None:
     """Why a run with config ``cfg`` cannot predict from its ONNX export here; None when it can."""
-    try:
-        variant, backbone = cfg["model"]["variant"], cfg["backbone"]
-    except (KeyError, TypeError):
+    model, backbone = cfg.get("model"), cfg.get("backbone")
+    if not isinstance(model, dict) or not isinstance(backbone, dict) or "variant" not in model:
         return "its config.yaml is not a run config"
+    variant = model["variant"]
     if not surely_cpu(device):
         return f"--device {device}: the network runs in PyTorch off the CPU"
     if variant == "retrieval":
@@ -117,6 +118,7 @@ class ExportedLocalizer:
             raise TransCampError(f"{self.path}: not a transcamp network export (no 'transcamp' metadata)")
         self.meta = json.loads(meta)
         self.inputs = [i.name for i in self._session.get_inputs()]
+        self._dtypes = {i.name: ONNX_DTYPES.get(i.type, np.float32) for i in self._session.get_inputs()}
         self.anchor_geometry = "anchor_index" in self.inputs
         self.anchor_feat = None
         if self.anchor_geometry:
@@ -147,8 +149,17 @@ class ExportedLocalizer:
         for name in self.inputs:
             if name not in batch:
                 raise TransCampError(f"{self.path}: the batch has no {name!r} input")
-            feed[name] = np.ascontiguousarray(batch[name])
-        q, t, attention = self._session.run(["q", "t", "attention"], feed)
+            x = batch[name]
+            kc = int(self.meta.get("corr_per_edge", 0))
+            if name in ("corr", "corr_mask") and x.shape[3] < kc:  # graphs of isolated nodes carry 1 slot
+                x = np.concatenate([x, np.zeros(x.shape[:3] + (kc - x.shape[3],) + x.shape[4:], x.dtype)], 3)
+            feed[name] = np.ascontiguousarray(x, dtype=self._dtypes[name])
+        try:
+            q, t, attention = self._session.run(["q", "t", "attention"], feed)
+        except Exception as exc:  # noqa: BLE001 - ONNX Runtime's errors, as one message naming the export
+            raise TransCampError(f"{self.path}: ONNX Runtime cannot run the exported network on this batch "
+                                 f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                                 "TRANSCAMP_RUNTIME=torch runs it in PyTorch") from exc
         return {"q": q, "t_world": t, "attention": attention}
 
 

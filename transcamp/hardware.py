@@ -23,8 +23,9 @@ if TYPE_CHECKING:
 
 def surely_cpu(requested: str = "auto") -> bool:
     """Whether ``--device requested`` resolves to the CPU, told without importing torch: ``cpu``,
-    or ``auto`` where no GPU can be seen (``$CUDA_VISIBLE_DEVICES`` empty or ``-1``, or no NVIDIA
-    or AMD device node in /dev). False where unsure: :func:`resolve_device` then decides."""
+    or ``auto`` where no GPU can be seen (``$CUDA_VISIBLE_DEVICES`` empty or ``-1``, or on Linux no
+    NVIDIA, AMD or WSL GPU device node in /dev). False where unsure (macOS included):
+    :func:`resolve_device` then decides."""
     requested = str(requested)
     if requested == "cpu":
         return True
@@ -33,7 +34,8 @@ def surely_cpu(requested: str = "auto") -> bool:
     if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
         return True
     dev = Path("/dev")
-    return platform.system() == "Linux" and not any(dev.glob("nvidia[0-9]*")) and not (dev / "kfd").exists()
+    return (platform.system() == "Linux" and not any(dev.glob("nvidia[0-9]*"))
+            and not (dev / "kfd").exists() and not (dev / "dxg").exists())
 
 
 def resolve_device(requested: str = "auto", local_rank: int | None = None) -> torch.device:

@@ -211,18 +211,34 @@ def exported_run(checkpoint: str | Path, device: str, refine, correction: dict |
     return load_exported_run(run_dir.parent if run_dir.is_file() else run_dir, device, bool(refine), correction)
 
 
-def export_for_later(P: SimpleNamespace, run, device: str, refine, correction: dict | None):
+def export_key(checkpoint: str | Path) -> Path | None:
+    """``exported.network_path`` of the run, None where its files cannot be read (the loader says why)."""
+    from transcamp.exported import network_path
+
+    run_dir = Path(checkpoint)
+    try:
+        return network_path(run_dir.parent if run_dir.is_file() else run_dir)
+    except OSError:
+        return None
+
+
+def export_for_later(P: SimpleNamespace, run, key, device: str, refine, correction: dict | None):
     """After loading ``run`` in PyTorch: where it could predict from an ONNX export but none is
     cached, write one (once per run; a warning where that fails) and predict from it, so that
-    this and every later localize of the run give the same poses. Else ``run`` itself."""
+    this and every later localize of the run give the same poses. Else ``run`` itself. ``key``:
+    the export's path, from the run's files as they were before the run was loaded."""
     from transcamp.exported import why_not
 
     if why_not(run.config, device, bool(refine), correction) is not None:
         return run
+    cached = exported_run(run.run_dir, device, refine, correction)  # (cached, where auto was not surely the CPU)
+    if cached is not None:
+        return cached
     try:
-        path = P.cache_network(run)
-    except (TransCampError, OSError) as exc:
-        print(f"transcamp localize: warning: the network stays in PyTorch: {exc}", file=sys.stderr)
+        path = P.cache_network(run, key)
+    except Exception as exc:  # noqa: BLE001 - the export only saves time: any failure keeps PyTorch
+        print(f"transcamp localize: warning: the network stays in PyTorch: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
         return run
     print(f"transcamp localize: exported the network to {path}; later localizes of this run skip PyTorch",
           file=sys.stderr)
@@ -288,7 +304,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     P = load_pipeline(network=run is None)
     if run is None:
         device = resolve_device(device)
-        run = export_for_later(P, P.load_run(checkpoint, device, option="--checkpoint"), str(device), refine,
+        key = export_key(checkpoint)
+        run = export_for_later(P, P.load_run(checkpoint, device, option="--checkpoint"), key, str(device), refine,
                                correction)
     exported = getattr(run.model, "takes_arrays", False)
     if exported:

@@ -17,7 +17,7 @@ import numpy as np
 from transcamp import poses
 from transcamp.errors import TransCampError
 from transcamp.io import read_rgb
-from transcamp.lazy_torch import torch
+from transcamp.lazy_torch import loaded, torch
 from transcamp.model.weights import IMAGENET_MEAN, IMAGENET_STD, backbone_stats
 
 
@@ -111,7 +111,7 @@ class PoseNormalizer:
         return cls(mean, scale if scale > 1e-12 else 1.0)
 
     def _cast(self, t):
-        if isinstance(t, torch.Tensor):
+        if loaded() and isinstance(t, torch.Tensor):  # (a tensor means torch is loaded)
             return (torch.as_tensor(self.mean, dtype=t.dtype, device=t.device), self.scale)
         return (self.mean, self.scale)
 

@@ -62,7 +62,7 @@ from transcamp.cliargs import default_shared_data, parse_size
 from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
-from transcamp.exported import network_path, read_run_config, why_not
+from transcamp.exported import bank_path, network_path, read_run_config, why_not
 from transcamp.graph.cache import GraphSettings
 from transcamp.graph.features import extract, load_gray
 from transcamp.graph.matching import match_pair
@@ -337,6 +337,7 @@ def measure_localize(run_dir: Path, scene: Path, frames: int, repeats: int, mode
                 out["startup_seconds"].append(startup_seconds())
                 out["startup_exported_seconds"].append(startup_seconds(network=False))
     network_path(run_dir).unlink(missing_ok=True)
+    bank_path(network_path(run_dir)).unlink(missing_ok=True)
     out["command"] = " ".join(cmd[2:]).replace(str(Path(tmp)), "OUT")
     for mode, v in walls.items():
         med = statistics.median(v)

@@ -77,23 +77,27 @@ def quat_canonical(q):
     return q * sign[..., None]
 
 
+def _hamilton(a, b):
+    """The four components of the Hamilton product ``a * b``, of tensors or arrays (TorchScript-able)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
 def quat_multiply_tensor(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``) of tensors; TorchScript-able,
     so the network uses it directly (:func:`quat_multiply` also takes numpy arrays)."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return torch.stack(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ),
-        dim=-1,
-    )
+    return torch.stack(_hamilton(a, b), dim=-1)
 
 
-quat_multiply = _numpy_compatible(quat_multiply_tensor)
+def quat_multiply(a, b):
+    """Hamilton product ``a * b``; torch, or numpy (float64, computed in numpy: the readers call it)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.stack(_hamilton(np.asarray(a, np.float64), np.asarray(b, np.float64)), -1)
+    return quat_multiply_tensor(a, b)
 
 
 def quat_inverse(q):
@@ -105,17 +109,18 @@ def quat_inverse(q):
     return conj / (q * q).sum(-1, keepdim=True).clamp_min(_EPS)
 
 
-@_numpy_compatible
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Rotation matrix ``[..., 3, 3]`` of a (not necessarily unit) quaternion ``[..., 4]``."""
-    w, x, y, z = quat_normalize(q).unbind(-1)
-    return torch.stack(
+def quat_to_matrix(q):
+    """Rotation matrix ``[..., 3, 3]`` of a (not necessarily unit) quaternion ``[..., 4]``; torch or numpy."""
+    xp, q = _array_module(q)
+    u = quat_normalize(q)
+    w, x, y, z = u[..., 0], u[..., 1], u[..., 2], u[..., 3]
+    return xp.stack(
         (
             1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
             2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
         ),
-        dim=-1,
+        -1,
     ).reshape(q.shape[:-1] + (3, 3))
 
 

@@ -136,12 +136,10 @@ def w2c_quat_to_qt(q_w2c: np.ndarray, t_w2c: np.ndarray | None = None, center: n
     norm = float(np.linalg.norm(q_w2c)) if np.abs(q_w2c).max() < 2 else np.inf
     if not 0.9 < norm < 1.1:
         raise TransCampError(f"{where(path, line)}: quaternion norm {norm:.3f} is not close to 1")
-    if t_w2c is not None:
-        pose = poses.Pose.from_world_to_camera(np.asarray(q_w2c, float), np.asarray(t_w2c, float))
-        q, t = pose.numpy()
-        return q, t
-    q_c2w = poses.quat_canonical(poses.quat_inverse(poses.quat_normalize(np.asarray(q_w2c, float))))
-    return q_c2w, np.asarray(center, dtype=np.float64).copy()
+    q_c2w = poses.quat_inverse(poses.quat_normalize(np.asarray(q_w2c, float)))
+    if t_w2c is not None:  # the centre -R^T t (as Pose.from_world_to_camera, in numpy)
+        return poses.quat_canonical(q_c2w), -poses.quat_to_matrix(q_c2w) @ np.asarray(t_w2c, float)
+    return poses.quat_canonical(q_c2w), np.asarray(center, dtype=np.float64).copy()
 
 
 def inside_root(root: Path, rel: str, source: str, folder: str = "") -> tuple[Path, str]:

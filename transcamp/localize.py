@@ -12,7 +12,10 @@ frames; ``--unordered`` (the default for a folder) gives every image a window of
 images by backbone descriptor and matches the pairs inside those windows. Features, matches and
 embeddings are computed with the run's graph settings into a temporary cache, where the matches
 are only held in memory (``--cache DIR`` keeps the cache, match files included, for a rerun).
-The images' local features start in a thread before torch loads (:func:`early_features`).
+The images' local features start in a thread before anything heavy loads (:func:`early_features`).
+On the CPU the run's network is exported to ONNX at its first localize and predicts from there in
+ONNX Runtime, so that later runs never import torch (``transcamp.exported``, which says when the
+network stays in PyTorch).
 
 Output: a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, the training data's units)
 with a ``#`` header naming the run, the input and the mode. A frame whose window gave it no

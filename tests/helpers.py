@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,14 @@ def assert_localize_matches_eval(run_dir: Path, scene: Path, tmp_path: Path) -> 
     assert table.names == ev.names
     np.testing.assert_allclose(table.t, ev.t, atol=1e-4)
     np.testing.assert_allclose(table.q, ev.q, atol=1e-4)
+
+
+def copy_test_images(folder: Path, scene: Path, count: int) -> Path:
+    """The first ``count`` images of the synthetic scene's test walk copied into ``folder`` (named
+    without ``.color``): query images from outside the dataset, for `transcamp localize`."""
+    for src in sorted((scene / "seq-03").glob("*.color.png"))[:count]:
+        shutil.copy(src, folder / src.name.replace(".color", ""))
+    return folder
 
 
 def tiny_run(tmp_path_factory, scene: Path, variant: str = "transcamp", *extra: str, label: str | None = None) -> Path:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import tiny_run
+from helpers import copy_test_images, tiny_run
 
 from transcamp import exported
 from transcamp.config import load_config
@@ -26,10 +26,7 @@ def run_dir(tmp_path_factory, synth_scene) -> Path:
 
 @pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
-    folder = tmp_path_factory.mktemp("exported-query")
-    for src in sorted((synth_scene / "seq-03").glob("*.color.png"))[:8]:
-        shutil.copy(src, folder / src.name)
-    return folder
+    return copy_test_images(tmp_path_factory.mktemp("exported-query"), synth_scene, 8)
 
 
 def test_why_not_names_each_reason(monkeypatch):

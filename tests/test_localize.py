@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
-from helpers import assert_localize_matches_eval, tiny_run
+from helpers import assert_localize_matches_eval, copy_test_images, tiny_run
 
 from transcamp import cli
 from transcamp.errors import TransCampError
@@ -29,9 +28,7 @@ def run_dir(tmp_path_factory, synth_scene) -> Path:
 @pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
     """Ten test-sequence images plus a blank one that cannot match anything."""
-    folder = tmp_path_factory.mktemp("query")
-    for src in sorted((synth_scene / "seq-03").glob("*.color.png"))[:10]:
-        shutil.copy(src, folder / src.name.replace(".color", ""))
+    folder = copy_test_images(tmp_path_factory.mktemp("query"), synth_scene, 10)
     cv2.imwrite(str(folder / "zz-blank.png"), np.full((256, 341, 3), 128, np.uint8))
     return folder
 

@@ -40,9 +40,9 @@ class FakeEncoder:
     def __init__(self):
         self.images = 0
 
-    def encode(self, images):
+    def encode_arrays(self, images):
         self.images += len(images)
-        return torch.stack([torch.as_tensor(img, dtype=torch.float32).mean((0, 1)) for img in images])
+        return np.stack([np.asarray(img, dtype=np.float32).mean((0, 1)) for img in images])
 
 
 def test_predict_frames_every_frame_once_in_world_units(part):

@@ -87,14 +87,10 @@ def test_import_graph_is_acyclic():
     assert find_cycle(edges) is None, f"import cycle: {' -> '.join(find_cycle(edges))}"
 
 
-# the exceptions: `transcamp localize` describes its images in a thread while the modules that
-# import torch load (3-4 s), so those load inside localize.load_pipeline (docs/usage.md, "Speed"),
-# and the modules on its torch-free path (an exported network, transcamp.exported) load the
-# PyTorch modules they need only where the PyTorch path runs
-DEFERRED = {"transcamp.localize": {"transcamp.datasets", "transcamp.embeddings", "transcamp.export",
-                                   "transcamp.exported", "transcamp.graph.cache", "transcamp.graph.prepare",
-                                   "transcamp.posefile", "transcamp.predict", "transcamp.refine",
-                                   "transcamp.refine.runs", "transcamp.runs"},
+# the exceptions: modules that import no torch themselves (`transcamp localize` predicts from a
+# run's ONNX export without it, transcamp.exported) load the PyTorch modules they need only where
+# the PyTorch path runs (docs/usage.md, "Localize without torch, session 15")
+DEFERRED = {"transcamp.localize": {"transcamp.export"},
             "transcamp.embeddings": {"transcamp.model.backbones"},
             "transcamp.model.runtime": {"transcamp.model.backbones"},
             "transcamp.refine.pipeline": {"transcamp.model.retrieval"},

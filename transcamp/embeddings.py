@@ -38,6 +38,7 @@ from transcamp.lazy_torch import torch
 from transcamp.model.runtime import (
     device_type,
     load_runtime_backbone,
+    pooled_backbone,
     requested_runtime,
     resolve_runtime,
     resolve_threads,
@@ -130,10 +131,8 @@ class BackboneEncoder:
                 warnings.warn(f"backbone {name}: {exc}; running it in PyTorch", stacklevel=2)
                 self.runtime = "torch"
         if self.runtime == "torch":  # the module the export is made from: the same normalisation
-            from transcamp.model.backbones import PooledBackbone
-
             self.device = torch.device(device)
-            self.net = PooledBackbone(self._torch_backbone()).to(self.device).eval()
+            self.net = pooled_backbone(self._torch_backbone()).to(self.device)
             if self.device.type == "cpu":
                 self.net = self.net.to(memory_format=torch.channels_last)
 
@@ -227,15 +226,14 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
     return feats if as_numpy else torch.from_numpy(feats)
 
 
-def _encode_mixed(encoder, images: list[np.ndarray]) -> np.ndarray:
+def _encode_mixed(encoder: BackboneEncoder, images: list[np.ndarray]) -> np.ndarray:
     """Encode images that may differ in size (grouped by shape, original order kept)."""
-    encode = getattr(encoder, "encode_arrays", None) or encoder.encode  # (a test's encoder may have only encode)
     feats: list[np.ndarray | None] = [None] * len(images)
     groups: dict[tuple, list[int]] = {}
     for i, img in enumerate(images):
         groups.setdefault(img.shape, []).append(i)
     for idx in groups.values():
-        for i, f in zip(idx, np.asarray(encode([images[i] for i in idx]))):
+        for i, f in zip(idx, encoder.encode_arrays([images[i] for i in idx])):
             feats[i] = f
     return np.stack(feats)
 

@@ -34,19 +34,27 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Sequence
 
 import cv2
 import numpy as np
-import yaml
 
 from transcamp.cliargs import add_correction_arguments, add_refine_arguments, correction_request, refine_request
 from transcamp.config import needs_graph
+from transcamp.datasets import Frame
+from transcamp.embeddings import embed
 from transcamp.errors import TransCampError
+from transcamp.exported import load_exported_run, network_path, read_run_config, why_not
+from transcamp.graph.cache import prefetch_features, window_pairs
 from transcamp.graph.features import FeatureSettings, FeatureThread
+from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
 from transcamp.io import check_output_file
+from transcamp.posefile import write_poses
+from transcamp.predict import inference_windows, predict_frames
+from transcamp.refine import format_report
+from transcamp.refine.runs import check_refine, refine_run_predictions
+from transcamp.runs import load_run, run_folder
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
@@ -181,71 +189,44 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
     return K
 
 
-def load_pipeline(network: bool = True) -> SimpleNamespace:
-    """What the pipeline calls. Its modules load on first use, so that the command describes the
-    images meanwhile (:func:`early_features`); ``import transcamp.localize`` itself does not
-    import torch. ``network=False`` loads only the torch-free stages (the run predicts from its
-    ONNX export, ``transcamp.exported``); ``True`` adds the PyTorch run loader, the export and
-    ``--refine`` (with torch: 3-4 s of start-up on a small machine)."""
-    from transcamp.embeddings import embed
-    from transcamp.graph.cache import prefetch_features, window_pairs
-    from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
-    from transcamp.posefile import write_poses
-    from transcamp.predict import inference_windows, predict_frames
-
-    stages = [embed, prefetch_features, window_pairs, graph_cache_dir, graph_settings, prepare_graph_cache,
-              write_poses, inference_windows, predict_frames]
-    if network:
-        from transcamp.export import cache_network
-        from transcamp.refine import format_report
-        from transcamp.refine.runs import check_refine, refine_run_predictions
-        from transcamp.runs import load_run
-
-        stages += [cache_network, format_report, check_refine, refine_run_predictions, load_run]
-    return SimpleNamespace(**{f.__name__: f for f in stages})
-
-
-def exported_run(checkpoint: str | Path, device: str, refine, correction: dict | None):
-    """The run predicting from its cached ONNX export (``exported.load_exported_run``), without
-    torch; None where it cannot (:func:`localize` then loads it in PyTorch)."""
-    from transcamp.exported import load_exported_run
-
-    run_dir = Path(checkpoint)
-    return load_exported_run(run_dir.parent if run_dir.is_file() else run_dir, device, bool(refine), correction)
-
-
-def export_key(checkpoint: str | Path) -> Path | None:
-    """``exported.network_path`` of the run, None where its files cannot be read (the loader says why)."""
-    from transcamp.exported import network_path
-
-    run_dir = Path(checkpoint)
+def network_run(checkpoint: str | Path, device: str, refine, correction: dict | None):
+    """``(run, device)``: the run predicting from its cached ONNX export, without torch
+    (``exported.load_exported_run``), where it can; else the run loaded in PyTorch on the
+    resolved device, exported for later where it could use an export (:func:`export_for_later`)."""
+    run_dir = run_folder(checkpoint)
+    run = load_exported_run(run_dir, device, bool(refine), correction)
+    if run is not None:
+        return run, "cpu"
+    device = resolve_device(device)
     try:
-        return network_path(run_dir.parent if run_dir.is_file() else run_dir)
+        key = network_path(run_dir)  # (before loading: the export is kept only under the files it was made of)
     except OSError:
-        return None
+        key = None  # (load_run says what is missing)
+    run = load_run(checkpoint, device, option="--checkpoint")
+    return export_for_later(run, key, str(device), refine, correction), device
 
 
-def export_for_later(P: SimpleNamespace, run, key, device: str, refine, correction: dict | None):
+def export_for_later(run, key: Path | None, device: str, refine, correction: dict | None):
     """After loading ``run`` in PyTorch: where it could predict from an ONNX export but none is
     cached, write one (once per run; a warning where that fails) and predict from it, so that
     this and every later localize of the run give the same poses. Else ``run`` itself. ``key``:
     the export's path, from the run's files as they were before the run was loaded."""
-    from transcamp.exported import why_not
-
     if why_not(run.config, device, bool(refine), correction) is not None:
         return run
-    cached = exported_run(run.run_dir, device, refine, correction)  # (cached, where auto was not surely the CPU)
+    cached = load_exported_run(run.run_dir, device, bool(refine), correction)  # (where auto was not surely the CPU)
     if cached is not None:
         return cached
+    from transcamp.export import cache_network  # (torch: loaded with the run already)
+
     try:
-        path = P.cache_network(run, key)
+        path = cache_network(run, key)
     except Exception as exc:  # noqa: BLE001 - the export only saves time: any failure keeps PyTorch
         print(f"transcamp localize: warning: the network stays in PyTorch: {type(exc).__name__}: {exc}",
               file=sys.stderr)
         return run
     print(f"transcamp localize: exported the network to {path}; later localizes of this run skip PyTorch",
           file=sys.stderr)
-    return exported_run(run.run_dir, device, refine, correction) or run
+    return load_exported_run(run.run_dir, device, bool(refine), correction) or run
 
 
 def frame_name(path: Path, root: Path) -> str:
@@ -255,8 +236,6 @@ def frame_name(path: Path, root: Path) -> str:
 
 def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None) -> list:
     """Frames of the query images (identity placeholder poses), in the given order."""
-    from transcamp.datasets import Frame
-
     return [Frame(name=frame_name(p, root), image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
                   sequence="query" if sequential else "", index=i, split="test", K=K) for i, p in enumerate(paths)]
 
@@ -264,19 +243,18 @@ def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndar
 def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
                    pattern: str = "*") -> FeatureThread | None:
     """Start describing a folder's images in a thread, with the run's feature settings, before
-    the pipeline's modules load (:func:`load_pipeline`); None where the run matches no pairs or
-    the input is not a readable folder of images (:func:`localize` then reports what is wrong)."""
-    run_dir = Path(checkpoint)
-    run_dir = run_dir.parent if run_dir.is_file() else run_dir
+    the run loads (:func:`network_run`; in PyTorch, 3-4 s of start-up); None where the run matches
+    no pairs or the input is not a readable folder of images (:func:`localize` then reports what
+    is wrong)."""
+    cfg = read_run_config(run_folder(checkpoint))
     try:
-        cfg = yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8"))
         graph, model = cfg["graph"], cfg["model"]
         if not (needs_graph(model["variant"]) or model.get("anchor_geometry")):
             return None
         settings = FeatureSettings(graph["features"], int(graph["max_keypoints"]), graph["long_side"])
         root = Path(images)
         paths = list_images(root, every, pattern) if root.is_dir() and every >= 1 else []
-    except (OSError, TypeError, KeyError, ValueError, yaml.YAMLError, TransCampError):
+    except (OSError, TypeError, KeyError, ValueError, TransCampError):
         return None
     return FeatureThread(settings, [(frame_name(p, root), p.resolve()) for p in paths]) if paths else None
 
@@ -303,16 +281,8 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     if images.is_file() and not video:
         raise TransCampError(f"--images {images}: not a folder or a video ({', '.join(VIDEO_EXTS)})")
     sequential = video if sequential is None else sequential
-    run = exported_run(checkpoint, device, refine, correction)
-    P = load_pipeline(network=run is None)
-    if run is None:
-        device = resolve_device(device)
-        key = export_key(checkpoint)
-        run = export_for_later(P, P.load_run(checkpoint, device, option="--checkpoint"), key, str(device), refine,
-                               correction)
+    run, device = network_run(checkpoint, device, refine, correction)
     exported = getattr(run.model, "takes_arrays", False)
-    if exported:
-        device = "cpu"
     shrink = run.set_correction(**(correction or {}))
     run_dir = run.run_dir
     window = run.window_size if window is None else int(window)
@@ -328,7 +298,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         if K is None:
             raise TransCampError("--refine needs --intrinsics (the 3x3 camera matrix of the images as stored)")
         train = run.training_frames()
-        P.check_refine([], train, overrides, run)
+        check_refine([], train, overrides, run)
     report = None
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-") as tmp:
         work = Path(tmp)
@@ -339,7 +309,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         frames = query_frames(paths, root, sequential, K)
         cache_root = Path(cache_dir) if cache_dir is not None else work / "cache"
         persist = cache_dir is not None  # a temporary cache: its matches are only held in memory
-        settings = P.graph_settings(run.config["graph"])
+        settings = graph_settings(run.config["graph"])
         computed = None
         if early is not None:
             done = early.collect()
@@ -347,26 +317,26 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
                 computed = {f.name: done[f.name] for f in frames if f.name in done}
         features = None  # local features in worker processes while the backbone runs (docs/usage.md, "Speed")
         if run.uses_graph and window > 1:
-            features = P.prefetch_features(P.graph_cache_dir(frames, cache_root), settings, frames,
+            features = prefetch_features(graph_cache_dir(frames, cache_root), settings, frames,
                                            run.config["graph"].get("workers"), computed)
-        emb = P.embed(frames, cache_root, run.config["backbone"], device, progress=progress, as_numpy=exported)[0]
+        emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress, as_numpy=exported)[0]
         graph = None
         if features is not None:
             features.wait()
-            windows, _ = P.inference_windows(frames, window, skip, emb, unordered=not sequential)
-            graph = P.prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
-                                          pairs=P.window_pairs(frames, windows), summary=False, keep=True,
+            windows, _ = inference_windows(frames, window, skip, emb, unordered=not sequential)
+            graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
+                                          pairs=window_pairs(frames, windows), summary=False, keep=True,
                                           persist=persist)
         model = run.model if exported else run.model.to(device)
-        q, t, extras = P.predict_frames(model, frames, graph, emb, run.normalizer, window, skip,
+        q, t, extras = predict_frames(model, frames, graph, emb, run.normalizer, window, skip,
                                         device, progress=progress, unordered=not sequential,
                                         images=run.image_source(),
                                         anchors=run.anchors(frames, emb, cache_root, progress, train, persist))
         q_raw, t_raw = q, t
         if refine:
-            queries = graph if graph is not None else P.prepare_graph_cache(frames, cache_root, run.config["graph"],
+            queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
                                                                             progress, pairs=[])
-            q, t, report = P.refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
+            q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
                                                     overrides=overrides, progress=progress, train_frames=train,
                                                     query_embeddings=emb)
     names = [f.name for f in frames]
@@ -383,12 +353,12 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
     if report is not None:
         out = Path(out)
-        raw = P.write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
+        raw = write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
                           comment="\n".join(header + ["poses before --refine"]))
         csv_path = report.write_csv(out.with_name(f"{out.stem}_refine.csv"))
-        header += [f"{P.format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
+        header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
-    out = P.write_poses(out, names, q, t, comment="\n".join(header))
+    out = write_poses(out, names, q, t, comment="\n".join(header))
     return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw,
                           extras.get("windows"))
 
@@ -437,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
                       refine=refine_request(args), early=early,
                       correction=correction_request(args))
     if result.refine is not None:
-        print(f"transcamp localize: {load_pipeline().format_report(result.refine.summary())}")
+        print(f"transcamp localize: {format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())
     print(f"transcamp localize: {len(result.names)} poses ({result.mode} windows of {result.window}, "
           f"variant {result.variant}) written to {result.out}")

@@ -94,11 +94,16 @@ def write_run_files(run_dir: Path, cfg: dict, normalizer: PoseNormalizer) -> Non
     write_atomic_text(run_dir / "normalizer.json", json.dumps(normalizer.to_dict(), indent=2) + "\n")
 
 
+def run_folder(path: str | Path) -> Path:
+    """The run directory ``path`` names: the folder itself, or the folder of the ``checkpoint.pt``
+    it names (unchecked: :func:`find_run_dir` checks)."""
+    path = Path(path)
+    return path.parent if path.is_file() else path
+
+
 def find_run_dir(path: str | Path, option: str = "--run") -> Path:
     """A run directory, or the folder of a ``checkpoint.pt`` inside one, with all its files."""
-    path = Path(path)
-    if path.is_file():
-        path = path.parent
+    path = run_folder(path)
     if not path.is_dir():
         raise TransCampError(f"{option} {path}: no such run directory or checkpoint file")
     for name in RUN_FILES:

@@ -23,8 +23,8 @@ the geometric refinement per query frame on a real capture (``bench.refine_speed
 process, from images on disk to the poses file: ``M`` frames rendered at ``--size``, a run of the
 packaged ``--localize-config`` (untrained: speed does not depend on the weights), a fresh cache,
 ``--sequential`` and ``--unordered`` alternating, ``--localize-repeats`` times each; frames/s =
-``M`` / wall time (median, min, max), next to the start-up time (``transcamp.localize.load_pipeline()`` in a
-fresh process).
+``M`` / wall time (median, min, max), next to the start-up time in a fresh process (``import
+transcamp.localize``, with and without the PyTorch modules).
 
 Times are medians over ``--repeats`` runs (after one warm-up for the networks); memory is the peak over the timed
 runs: on CUDA ``torch.cuda.max_memory_allocated``, on CPU the peak resident-set growth sampled
@@ -278,12 +278,13 @@ def profile_window(pipe: Pipeline, n: int, top: int = 12) -> dict:
 
 
 def startup_seconds(network: bool = True) -> float:
-    """Wall time of a fresh process that loads ``transcamp localize``'s pipeline modules (the
-    command's start-up, which it spends describing the images in a thread): with torch and the
-    network, or (``network=False``) only those of a run that predicts from its ONNX export."""
+    """Wall time of a fresh process that loads ``transcamp localize``'s modules (the command's
+    start-up, which it spends describing the images in a thread): with torch and the network
+    modules that a run in PyTorch loads, or (``network=False``) only those of a run that predicts
+    from its ONNX export."""
+    code = "import transcamp.localize" + ("; import transcamp.export, transcamp.model.build" if network else "")
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", f"import transcamp.localize as L; L.load_pipeline({network})"], check=True,
-                   capture_output=True)
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
     return time.perf_counter() - t0
 
 

@@ -122,11 +122,17 @@ def export_dir() -> Path:
     return cache_root({}) / "backbones"
 
 
-def export_onnx_bytes(backbone) -> bytes:
-    """The backbone (an ``nn.Module``) as ONNX: uint8 images ``[B,H,W,3]`` -> pooled ``[B,C]`` (dynamic B, H, W)."""
+def pooled_backbone(backbone):
+    """``backbones.PooledBackbone`` of ``backbone`` in eval mode: what is exported, and what the
+    PyTorch runtime runs (torch loads here, only where a backbone runs in PyTorch)."""
     from .backbones import PooledBackbone
 
-    net = PooledBackbone(backbone).eval()
+    return PooledBackbone(backbone).eval()
+
+
+def export_onnx_bytes(backbone) -> bytes:
+    """The backbone (an ``nn.Module``) as ONNX: uint8 images ``[B,H,W,3]`` -> pooled ``[B,C]`` (dynamic B, H, W)."""
+    net = pooled_backbone(backbone)
     buf = io.BytesIO()
     try:
         with warnings.catch_warnings(), torch.no_grad():
@@ -195,11 +201,9 @@ def check_images(seed: int = 0, size: tuple[int, int] = (96, 128)) -> np.ndarray
 
 def max_difference(run: RuntimeBackbone, backbone) -> float:
     """Largest absolute difference of ``run``'s pooled features from PyTorch's on :func:`check_images`."""
-    from .backbones import PooledBackbone
-
     x = check_images()
     with torch.inference_mode():
-        ref = PooledBackbone(backbone).eval()(torch.from_numpy(x)).numpy()
+        ref = pooled_backbone(backbone)(torch.from_numpy(x)).numpy()
     return float(np.abs(run(x) - ref).max())
 
 

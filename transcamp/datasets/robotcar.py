@@ -4,15 +4,19 @@ Layout, per traversal (folder named by its start time, e.g. ``2014-06-26-08-53-5
 ``ROOT/`` or ``ROOT/SCENE/``: ``stereo.timestamps`` (``<microseconds> <chunk>`` per line),
 ``stereo/centre/<microseconds>.png`` (raw 8-bit Bayer images, GBRG pattern) and ``gps/ins.csv``.
 
-Pose convention: ``ins.csv`` gives the INS (vehicle) pose in a local north-east-down frame:
-position ``northing, easting, down`` (UTM, metres) and orientation ``roll, pitch, yaw`` (radians),
-``R_world_vehicle = Rz(yaw) Ry(pitch) Rx(roll)`` with vehicle axes x forward, y right, z down (as
-the RobotCar SDK builds it). Poses are interpolated to the image timestamps (linear for
-position, slerp for orientation) and turned into camera-to-world poses in OpenCV camera axes
-(x right, y down, z forward) by the fixed axis permutation :data:`R_VEHICLE_CAMERA`; like MapNet,
-the camera-INS lever arm is not applied. Positions are given relative to :data:`ORIGIN_NED`
-(a fixed point in Oxford) so that float32 keeps centimetres. Images outside the INS time range
-are dropped with a counted warning.
+Pose convention, the RobotCar SDK's: ``ins.csv`` gives the INS pose in a local north-east-down
+frame: position ``northing, easting, down`` (UTM, metres) and orientation ``roll, pitch, yaw``
+(radians), ``R_world_ins = Rz(yaw) Ry(pitch) Rx(roll)`` with INS axes x forward, y right, z down.
+The SDK's ``extrinsics/ins.txt`` gives the INS pose in the stereo camera's frame (its
+``extrinsics/stereo.txt`` is zero: every extrinsic is relative to the stereo camera), and the
+camera model's ``G_camera_image`` turns OpenCV image axes (x right, y down, z forward) into that
+frame (x forward, y right, z down). Poses are interpolated to the image timestamps (linear for
+position, slerp for orientation) and turned into camera-to-world poses in OpenCV axes,
+``R_world_image = R_world_ins R_stereo_ins^T R_stereo_image`` (:data:`R_INS_IMAGE`: the INS is
+mounted 2.4 degrees off the camera). Like MapNet, the position is the INS's: the camera-INS lever
+arm :data:`CAMERA_IN_INS` (2.09 m) is not applied. Positions are given relative to
+:data:`ORIGIN_NED` (a fixed point in Oxford) so that float32 keeps centimetres. Images outside the
+INS time range are dropped with a counted warning.
 
 Intrinsics: ``stereo/centre`` is the SDK's ``stereo_narrow_left`` camera; with the SDK's
 ``models/stereo_narrow_left.txt`` (first line ``fx fy cx cy``) in ``ROOT/models/`` (or
@@ -51,9 +55,6 @@ SPLITS: dict[str, dict[str, list[str]]] = {
     "full": {"train": ["2014-11-28-12-07-13", "2014-12-02-15-30-08"], "test": ["2014-12-12-10-45-15"]},
 }
 
-# R_vehicle_camera: its columns are the OpenCV camera axes (right, down, forward) in vehicle
-# axes (forward, right, down): x_cam = y_vehicle, y_cam = z_vehicle, z_cam = x_vehicle.
-R_VEHICLE_CAMERA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 ORIGIN_NED = np.array([5735000.0, 620000.0, 0.0])
 INS_COLUMNS = ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw")
 MODELS_FILE = "stereo_narrow_left.txt"  # the SDK's camera model of stereo/centre
@@ -69,6 +70,16 @@ def euler_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.
         np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
         np.stack([-sp, cp * sr, cp * cr], -1),
     ], -2)
+
+
+# The SDK's extrinsics/ins.txt (x y z roll pitch yaw): the INS pose in the stereo camera's frame.
+SDK_INS_EXTRINSICS = (-1.7132, 0.1181, 1.1948, -0.0125, 0.0400, 0.0050)
+# The rotation of G_camera_image in the SDK's models/stereo_narrow_left.txt: its columns are the
+# OpenCV image axes (right, down, forward) in the camera frame's axes (forward, right, down).
+R_STEREO_IMAGE = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+R_STEREO_INS = euler_to_matrix(*(np.array(a) for a in SDK_INS_EXTRINSICS[3:]))
+R_INS_IMAGE = R_STEREO_INS.T @ R_STEREO_IMAGE
+CAMERA_IN_INS = -R_STEREO_INS.T @ np.array(SDK_INS_EXTRINSICS[:3])  # the lever arm, metres in INS axes
 
 
 def read_ins(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -103,13 +114,14 @@ def read_ins(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def interpolate_ins(ins_t: np.ndarray, ins_v: np.ndarray, times: np.ndarray):
-    """Camera-to-world (q [M, 4], t [M, 3]) at ``times`` (all inside the INS range)."""
+    """Camera-to-world (q [M, 4], t [M, 3]) at ``times`` (all inside the INS range): the camera's
+    orientation (:data:`R_INS_IMAGE`) at the INS's position."""
     i = np.clip(np.searchsorted(ins_t, times, side="right") - 1, 0, len(ins_t) - 2)
     alpha = ((times - ins_t[i]) / (ins_t[i + 1] - ins_t[i]).astype(np.float64))[:, None]
     pos = (1 - alpha) * ins_v[i, :3] + alpha * ins_v[i + 1, :3] - ORIGIN_NED
-    q_vehicle = poses.matrix_to_quat(euler_to_matrix(ins_v[:, 3], ins_v[:, 4], ins_v[:, 5]))
-    q = poses.quat_slerp(q_vehicle[i], q_vehicle[i + 1], alpha[:, 0])
-    q_cam = poses.quat_canonical(poses.quat_multiply(q, poses.matrix_to_quat(R_VEHICLE_CAMERA)))
+    q_ins = poses.matrix_to_quat(euler_to_matrix(ins_v[:, 3], ins_v[:, 4], ins_v[:, 5]))
+    q = poses.quat_slerp(q_ins[i], q_ins[i + 1], alpha[:, 0])
+    q_cam = poses.quat_canonical(poses.quat_multiply(q, poses.matrix_to_quat(R_INS_IMAGE)))
     return q_cam, pos
 
 

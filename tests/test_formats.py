@@ -461,3 +461,96 @@ def test_cambridge_dataset_txt_from_real_values(shared_data, tmp_path):
     expected = cambridge_to_camera_to_world(raw)
     assert fmt == "cambridge" and len(table) == len(raw)
     assert np.allclose(table.t, expected.t, atol=0) and np.allclose(table.q, expected.q, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- peers' rules
+
+
+def test_kapture_pose_given_twice_is_an_error(tmp_path):
+    """Two trajectories.txt rows for one (timestamp, device) are refused naming both lines, not the later kept."""
+    root = write_kapture(tmp_path / "k")
+    traj = root / "sensors" / "trajectories.txt"
+    traj.write_text(traj.read_text() + "0, cam0, 1, 0, 0, 0, 0, 0, 0\n")
+    with pytest.raises(TransCampError, match=r"^kapture \(detected\): .*trajectories\.txt:5: a second pose for "
+                                             r"\(timestamp, device\) = \(0, cam0\), first on line 3"):
+        read_table(root)
+    root = write_kapture(tmp_path / "k2")
+    rigs = root / "sensors" / "rigs.txt"
+    rigs.write_text(rigs.read_text() + "rig, cam0, 1, 0, 0, 0, 0, 0, 0\n")
+    with pytest.raises(TransCampError, match=r"rigs\.txt:4: a second pose for \(rig, sensor\) = \(rig, cam0\), first "
+                                             r"on line 3"):
+        read_table(root, "kapture")
+
+
+def test_tum_repeated_timestamp_keeps_the_first_row(tmp_path):
+    """The official fr2/desk ground truth repeats a timestamp: the file reads (as evo reads it), the
+    first row kept and both lines named; a timestamp that is not a number is a line error."""
+    path = write_tum(tmp_path / "groundtruth.txt")
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines + [lines[2], lines[3].replace(" 0 0 0 0 0 0 1", " 5 0 0 0 0 0 1")]) + "\n")
+    table, fmt = read_table(path)
+    assert fmt == "tum" and table.names == ["1305031102.175304", "1305031102.211214"] and table.lines == [3, 4]
+    assert_known_pose(table, "1305031102.175304")
+    assert np.array_equal(table.t[1], [0, 0, 0])
+    assert any("kept the first row of 2 repeated frame(s), line 5 repeats 3 (the same pose), 6 repeats 4 "
+               "(another pose)" in w for w in table.warnings)
+    path.write_text("\n".join(lines[:2] + ["1305031102.17530x 0 0 0 0 0 0 1"]) + "\n")
+    with pytest.raises(TransCampError, match=r"^tum \(detected\): .*groundtruth\.txt:3: timestamp is not a finite "
+                                             r"number: '1305031102.17530x'"):
+        read_table(path)
+
+
+def test_tum_extension_decides_a_headerless_file(tmp_path):
+    text = "".join(ln + "\n" for ln in write_tum(tmp_path / "with_header.txt").read_text().splitlines()[2:])
+    (tmp_path / "traj.txt").write_text(text)
+    with pytest.raises(TransCampError, match=r"ambiguous, it could be poses or tum"):
+        read_table(tmp_path / "traj.txt")
+    (tmp_path / "traj.tum").write_text(text)
+    table, fmt = read_table(tmp_path / "traj.tum")
+    assert fmt == "tum" and candidates(tmp_path / "traj.tum") == ["tum"]
+    assert_known_pose(table, "1305031102.175304")
+    assert read_table(tmp_path / "traj.txt", "tum")[1] == "tum"
+
+
+@pytest.mark.parametrize("name,text,message", [
+    ("poses_chess.txt", "a.png 1 0 0 0 1 2 3 0.5 0.1 100\nb.png 1 0 0 0 1 2 nan 0.5 0.1 100\n",
+     r"^ace \(detected by its 11 fields per line\): .*poses_chess\.txt:2: tz is not finite"),
+    ("06.txt", "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n1 0 0 0 0 1 0 0 0 0 1 2\n",
+     r"^kitti \(detected by its 12 fields per line\): .*06\.txt:2: expected 12 numbers, found 11"),
+    ("traj.tum", "1.0 0 0 0 0 0 0 1\n1.1 0 0 0 0 0 0 0\n",
+     r"^tum \(detected by its name traj\.tum\): .*traj\.tum:2: quaternion has zero norm"),
+    ("trajectories.txt", "0, cam0, 1, 0, 0, 0, 1, 2, 3\n1, cam0, 1, 0, 0, 0, 1, 2\n",
+     r"^kapture \(detected by its name trajectories\.txt\): .*trajectories\.txt:2: expected 9 comma-separated"),
+])
+def test_a_bad_line_in_the_one_format_of_its_shape_gets_its_line_error(tmp_path, name, text, message):
+    """No layout fits every line, but the field count (or the name) fits one format only: its precise
+    line error, not 'cannot tell the pose format'."""
+    path = tmp_path / name
+    path.write_text(text)
+    if name == "trajectories.txt":
+        (tmp_path / "records_camera.txt").write_text("0, cam0, a.png\n")
+    with pytest.raises(TransCampError, match=message):
+        read_table(path)
+
+
+def test_7scenes_scene_splits_and_missing_files(tmp_path):
+    """A scene folder carries each frame's split; an empty sequence folder or an image without its
+    pose file is an error naming it, as in the dataset reader."""
+    scene = write_7scenes(tmp_path / "chess")
+    (scene / "seq-02").mkdir()
+    (scene / "seq-02" / "frame-000000.pose.txt").write_text(matrix_text(np.eye(4)))
+    (scene / "TrainSplit.txt").write_text("sequence2\n")
+    (scene / "TestSplit.txt").write_text("sequence1\n")
+    table, _ = read_table(scene)
+    assert table.extra["split"] == ["test", "test", "train"]
+    (scene / "TrainSplit.txt").unlink()
+    with pytest.raises(TransCampError, match=r"TrainSplit\.txt is missing \(TrainSplit\.txt and TestSplit\.txt go"):
+        read_table(scene)
+    (scene / "TrainSplit.txt").write_text("sequence2\n")
+    (scene / "seq-02" / "frame-000001.color.png").write_bytes(b"")
+    with pytest.raises(TransCampError, match=r"seq-02/frame-000001\.pose\.txt is missing \(its image"):
+        read_table(scene)
+    for f in (scene / "seq-02").iterdir():
+        f.unlink()
+    with pytest.raises(TransCampError, match=r"seq-02 holds no frame-XXXXXX\.pose\.txt files"):
+        read_table(scene, "7scenes")

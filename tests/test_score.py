@@ -214,3 +214,136 @@ def test_out_that_is_a_file_is_refused_first(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1
     assert err.startswith("transcamp score: error: --out ") and "taken: is a file, expected a folder" in err
+
+
+# --------------------------------------------------------------------------- peers' rules
+
+
+def write_scene_folder(scene: Path, train=(2, 3), test=(1, 4), frames=3) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """A 7-Scenes scene folder (pose files and split files only): the names, q and t of every frame."""
+    names, q, t = [], [], []
+    for s in sorted(train + test):
+        n_s, q_s, t_s = known_poses(frames)
+        (scene / f"seq-{s:02d}").mkdir(parents=True)
+        for name, T, qi, ti in zip(n_s, qt_to_matrix(q_s, t_s + s), q_s, t_s + s):
+            name = name.replace("seq-01", f"seq-{s:02d}")
+            (scene / name.replace(".color.png", ".pose.txt")).write_text(
+                "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in T))
+            names.append(name)
+            q.append(qi)
+            t.append(ti)
+    (scene / "TrainSplit.txt").write_text("".join(f"sequence{s}\n" for s in train))
+    (scene / "TestSplit.txt").write_text("".join(f"sequence{s}\n" for s in test))
+    return names, np.array(q), np.array(t)
+
+
+def test_7scenes_scene_folder_is_scored_on_its_test_split(tmp_path, capsys):
+    """A perfect prediction of the test split scores 0 error and 100 % recall (not a median of inf and
+    50 % with the training sequences counted as failures), and the output says which split was scored."""
+    names, q, t = write_scene_folder(tmp_path / "stairs")
+    test = [i for i, n in enumerate(names) if n.startswith(("seq-01", "seq-04"))]
+    write_poses(tmp_path / "pred.txt", [names[i] for i in test], q[test], t[test])
+    args = ["score", "--pred", str(tmp_path / "pred.txt"), "--gt", str(tmp_path / "stairs")]
+    assert main(args + ["--out", str(tmp_path / "out")]) == 0
+    out, err = capsys.readouterr()
+    assert "scored on the test split (TestSplit.txt: seq-01, seq-04): 6 of 12 ground-truth frames" in out
+    m = json.loads((tmp_path / "out/metrics.json").read_text())
+    assert (m["num_frames"], m["num_missing"], m["split"]) == (6, 0, "test")
+    assert m["median_translation_error"] < 1e-9 and m["recall"]["0.05m_5deg"] == 1.0
+    assert main(args + ["--split", "all"]) == 0
+    out = capsys.readouterr().out
+    assert "frames in ground truth   12" in out and "missing (failures)       6" in out and "--split all" in out
+    assert main(args + ["--split", "train"]) == 2
+    assert "every prediction is of a frame outside the train split" in capsys.readouterr().err
+    write_poses(tmp_path / "all.txt", names, q, t)  # predictions of training frames are left out, and said so
+    assert main(["score", "--pred", str(tmp_path / "all.txt"), "--gt", str(tmp_path / "stairs")]) == 0
+    out, err = capsys.readouterr()
+    assert "6 prediction(s) of other frames left out" in out and "ignored (not in GT)      0" in out
+    assert "ignored" not in err
+    assert main(["score", "--pred", str(tmp_path / "all.txt"), "--gt", str(tmp_path / "all.txt"),
+                 "--split", "test"]) == 2
+    assert "--split test: " in capsys.readouterr().err
+
+
+def test_7scenes_sample_perfect_test_prediction(shared_data, tmp_path, capsys):
+    from transcamp.formats import read_table
+
+    table, _ = read_table(shared_data / "7scenes_sample/stairs")
+    test = [i for i, s in enumerate(table.extra["split"]) if s == "test"]
+    write_poses(tmp_path / "pred.txt", [table.names[i] for i in test], table.q[test], table.t[test])
+    assert main(["score", "--pred", str(tmp_path / "pred.txt"), "--gt", str(shared_data / "7scenes_sample/stairs"),
+                 "--out", str(tmp_path / "out")]) == 0
+    m = json.loads((tmp_path / "out/metrics.json").read_text())
+    assert (m["num_frames"], m["num_missing"]) == (6, 0) and m["median_translation_error"] == 0.0
+    assert "scored on the test split (TestSplit.txt: seq-01, seq-04)" in capsys.readouterr().out
+
+
+def write_kitti_lines(path: Path, t) -> Path:
+    path.write_text("".join(f"1 0 0 {x!r} 0 1 0 0 0 0 1 {0.5 * x!r}\n" for x in t))
+    return path
+
+
+def test_kitti_lengths_must_match(tmp_path, capsys):
+    """KITTI frames are their line numbers: a prediction one line short is refused with both counts
+    (as evo refuses it), instead of every later frame being scored against the next one's pose."""
+    gt = write_kitti_lines(tmp_path / "06.txt", [1.2 * i for i in range(5)])
+    pred = write_kitti_lines(tmp_path / "pred.txt", [1.2 * i for i in range(5) if i != 2])
+    assert main(["score", "--pred", str(pred), "--gt", str(gt)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pred.txt: 4 KITTI poses but" in err and "06.txt has 5" in err
+    assert main(["score", "--pred", str(gt), "--gt", str(gt), "--out", str(tmp_path / "out")]) == 0
+    assert json.loads((tmp_path / "out/metrics.json").read_text())["num_predicted"] == 5
+
+
+def test_associate_is_one_to_one_nearest_first():
+    from transcamp.score import associate
+
+    # 1.003 is nearest to 1.002 and takes it; 1.000 would have to share it, so it stays unpaired
+    pred, gt = associate([1.000, 1.003, 2.0], [1.002, 1.012, 2.0105, 2.009])
+    assert pred.tolist() == [1, 2] and gt.tolist() == [0, 3]
+    pred, gt = associate([0.0, 0.004], [0.002])  # a tie goes to the earlier prediction
+    assert (pred.tolist(), gt.tolist()) == ([0], [0])
+    assert associate([5.0], [5.02], 0.01)[0].size == 0 and associate([5.0], [5.02], 0.03)[0].size == 1
+
+
+def test_tum_trajectory_is_associated_by_timestamp(shared_data, tmp_path, capsys):
+    """A 30 Hz SLAM-like trajectory against the 100 Hz TUM ground truth: timestamps 3 ms off every
+    ground-truth stamp (7.7 ms apart at least), so no name matches; associated within --t-max-diff,
+    it scores exactly."""
+    gt_path = shared_data / "poses_only/tum/freiburg1_xyz-groundtruth.txt"
+    raw = np.loadtxt(gt_path)
+    picked = raw[::3].copy()
+    picked[:, 0] += 0.003
+    lines = [f"{r[0]:.6f} " + " ".join(repr(float(v)) for v in r[1:]) for r in picked]
+    pred = tmp_path / "traj.tum"
+    pred.write_text("\n".join(lines) + "\n")
+    args = ["score", "--pred", str(pred), "--gt", str(gt_path)]
+    assert main(args + ["--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert f"associated {len(picked)} of {len(picked)} predicted timestamps with ground truth ({len(raw)} poses) " \
+           "within 0.01 s" in out
+    m = json.loads((tmp_path / "out/metrics.json").read_text())
+    assert (m["num_frames"], m["num_predicted"], m["num_missing"]) == (len(picked), len(picked), 0)
+    assert m["max_translation_error"] < 1e-12 and m["association"]["associated"] == len(picked)
+    assert main(args + ["--t-max-diff", "0.002"]) == 2
+    assert "no predicted timestamp is within --t-max-diff 0.002 s" in capsys.readouterr().err
+    assert main(args + ["--t-max-diff", "nan"]) == 2
+    assert "--t-max-diff: expected seconds >= 0" in capsys.readouterr().err
+
+
+def test_tum_unassociated_predictions_are_counted(tmp_path, capsys):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(f"{10 + 0.01 * i:.2f} {i} 0 0 0 0 0 1\n"
+                                                              for i in range(10)))
+    pred = tmp_path / "pred.tum"
+    pred.write_text("10.001 0 0 0 0 0 0 1\n10.052 5 0 0 0 0 0 1\n11.5 0 0 0 0 0 0 1\n")
+    assert main(["score", "--pred", str(pred), "--gt", str(gt), "--t-max-diff", "0.005"]) == 0
+    out, err = capsys.readouterr()
+    assert "associated 2 of 3 predicted timestamps with ground truth (10 poses) within 0.005 s" in out
+    assert "ignored (not in GT)      1" in out and "ignored 1 prediction(s) with no ground-truth timestamp" in err
+    assert "100.0 %" in out
+    names, q, t = known_poses()
+    write_poses(tmp_path / "p.txt", names, q, t)
+    assert main(["score", "--pred", str(tmp_path / "p.txt"), "--gt", str(tmp_path / "p.txt"),
+                 "--t-max-diff", "0.1"]) == 2
+    assert "--t-max-diff: applies to TUM trajectories on both sides" in capsys.readouterr().err

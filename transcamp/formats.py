@@ -5,21 +5,25 @@ Every reader returns a :class:`~transcamp.posefile.PoseTable` in the project's c
 ``transcamp score`` and ``transcamp convert`` compare and rewrite peer outputs without a
 hand-written converter. :data:`FORMATS` names each format with its layout, its convention and
 the source it was checked against; :func:`candidates` / :func:`detect` tell a format from the
-file itself where only one fits, and :func:`read_table` reads with a named or detected format.
-Errors name the format, the file and the line; a file that fails (or reads but looks like
-another format) says which format it looks like.
+file itself where only one fits (or, where no layout fits every line, where the file's name or
+field count shows only one, so that its line error is reported), and :func:`read_table` reads
+with a named or detected format. Errors name the format, the file and the line; a file that fails
+(or reads but looks like another format) says which format it looks like. Peer files follow their
+peers' rules: a repeated TUM timestamp keeps its first row (evo), a repeated kapture
+(timestamp, device) is an error, a 7-Scenes scene carries its split.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from transcamp.datasets import cambridge, colmap, common, kitti
+from transcamp.datasets import cambridge, colmap, common, kitti, sevenscenes
 from transcamp.errors import TransCampError
 from transcamp.posefile import (
     CAMERA_TO_WORLD,
@@ -211,6 +215,42 @@ def _sniff_cambridge(probe: _Probe) -> int:
     return NO
 
 
+_sniff_tum_table = _table_sniffer(TUM_FIELDS, 4, numeric_name=True, header=True)
+
+
+def _sniff_tum(probe: _Probe) -> int:
+    """TUM's header comment decides, and so does a ``.tum`` extension on lines that fit (headerless TUM
+    lines also fit the poses layout, a timestamp for a name)."""
+    score = _sniff_tum_table(probe)
+    return DECISIVE if score == FITS and probe.path.suffix.lower() == ".tum" else score
+
+
+# --------------------------------------------------------------------------- a file's shape
+
+
+def _shape(count: int = 0, separator: str | None = None, numeric_name: bool = False,
+           names: tuple[str, ...] = ()) -> Callable[[_Probe], tuple[int, str]]:
+    """How a file that fits no layout line by line still shows its format: by its file name or
+    extension (``names``: ``images.txt``, ``.tum``; decisive), else by the field count that most
+    data lines share (``count``; with a number first where ``numeric_name``). Returns ``(NO |
+    FITS | DECISIVE, what showed it)``; the one format shown reports its own line error."""
+
+    def shape(probe: _Probe) -> tuple[int, str]:
+        if probe.kind != "text":
+            return NO, ""
+        if probe.path.name in names or probe.path.suffix.lower() in names:
+            return DECISIVE, f"its name {probe.path.name}"
+        rows = [[f.strip() for f in ln.split(separator)] for ln in probe.lines] if separator else probe.rows
+        tally = Counter(len(r) for r in rows).most_common(2)
+        if not count or not tally or tally[0][0] != count or (len(tally) == 2 and tally[1][1] == tally[0][1]):
+            return NO, ""
+        if numeric_name and 2 * sum(_number(r[0]) is not None for r in rows if len(r) == count) <= tally[0][1]:
+            return NO, ""
+        return FITS, f"its {count} {'comma-separated ' if separator else ''}fields per line"
+
+    return shape
+
+
 # --------------------------------------------------------------------------- readers
 
 
@@ -266,6 +306,19 @@ def _kapture_key(timestamp: str, device: str) -> tuple[int | str, str]:
     return (int(timestamp) if timestamp.isdigit() else timestamp), device
 
 
+def _kapture_unique(path: Path, fields: str, key: str) -> dict[tuple[int | str, str], tuple[int, list[str]]]:
+    """Rows of a kapture ``trajectories.txt`` / ``rigs.txt`` by their first two fields (``key`` names
+    them); a second row for one key is an error naming both lines, as a repeated name is elsewhere."""
+    rows: dict[tuple[int | str, str], tuple[int, list[str]]] = {}
+    for line, row in _kapture_rows(path, fields):
+        k = _kapture_key(*row[:2])
+        if k in rows:
+            raise TransCampError(f"{path}:{line}: a second pose for ({key}) = ({row[0]}, {row[1]}), first on line "
+                                 f"{rows[k][0]}; keep one")
+        rows[k] = (line, row)
+    return rows
+
+
 def _kapture_pose(path: Path, line: int, row: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """World-to-device ``(q, t)`` of a trajectories/rigs row (``qw..tz`` in its last 7 fields)."""
     if "" in row[2:]:
@@ -287,11 +340,10 @@ def _read_kapture(path: Path) -> PoseTable:
     for needed in (traj_path, records_path):
         if not needed.is_file():
             raise TransCampError(f"{needed}: missing (kapture needs trajectories.txt and records_camera.txt)")
-    trajectory = {_kapture_key(*row[:2]): (line, row) for line, row in
-                  _kapture_rows(traj_path, KAPTURE_TRAJECTORY_FIELDS)}
+    trajectory = _kapture_unique(traj_path, KAPTURE_TRAJECTORY_FIELDS, "timestamp, device")
     rigs: dict[str, list[tuple[str, int, list[str]]]] = {}
     if rigs_path.is_file():
-        for line, row in _kapture_rows(rigs_path, KAPTURE_RIG_FIELDS):
+        for line, row in _kapture_unique(rigs_path, KAPTURE_RIG_FIELDS, "rig, sensor").values():
             rigs.setdefault(row[1], []).append((row[0], line, row))
     builder = TableBuilder(traj_path, WORLD_TO_CAMERA)
     seen: dict[str, int] = {}
@@ -339,31 +391,63 @@ def _seven_scenes_name(pose_file: Path, base: Path) -> str:
 def _read_7scenes(path: Path) -> PoseTable:
     """A folder of 4x4 camera-to-world pose files: a 7-Scenes scene (``seq-XX/frame-*.pose.txt``,
     names ``seq-XX/frame-XXXXXX.color.png`` as the dataset reader gives) or a DSAC*/ACE split
-    folder (``poses/``, names as in their pose logs). Non-finite poses are dropped and reported."""
+    folder (``poses/``, names as in their pose logs). Non-finite poses are dropped and reported.
+    A scene's sequences follow the dataset reader's rules (a sequence folder without frames, or an
+    image without its pose file, is an error); with ``TrainSplit.txt``/``TestSplit.txt`` each row's
+    split is in ``extra["split"]`` (``train``, ``test``, or empty for a sequence in neither), which
+    ``transcamp score`` uses to score the test split."""
     folder = Path(path)
     if not folder.is_dir():
         raise TransCampError(f"{folder}: not a folder (7scenes reads a folder of frame-XXXXXX.pose.txt files)")
-    base = folder / "poses" if (folder / "poses").is_dir() and not any(folder.glob("seq-*")) else folder
-    files = sorted(base.rglob("*.pose.txt"))
-    if not files and base.name == "poses":
-        files = sorted(base.glob("*.txt"))
+    sequences = sorted(p.name for p in folder.glob("seq-*") if p.is_dir())
+    has_splits = bool(sequences) and any((folder / f).exists() for f in sevenscenes.SPLIT_FILES.values())
+    if sequences:
+        split_of = sevenscenes.read_splits(folder, set(sequences), "TrainSplit.txt and TestSplit.txt go together") \
+            if has_splits else {}
+        files = [(pose_file, f"{seq}/{image.name}", split_of.get(seq, "")) for seq in sequences
+                 for _, pose_file, image in sevenscenes.sequence_frames(folder / seq)]
+    else:
+        base = folder / "poses" if (folder / "poses").is_dir() else folder
+        found = sorted(base.rglob("*.pose.txt"))
+        if not found and base.name == "poses":
+            found = sorted(base.glob("*.txt"))
+        files = [(pose_file, _seven_scenes_name(pose_file, base), "") for pose_file in found]
     if not files:
         raise TransCampError(f"{folder}: no *.pose.txt files")
     builder = TableBuilder(folder, CAMERA_TO_WORLD)
-    dropped = []
-    for pose_file in files:
-        name = _seven_scenes_name(pose_file, base)
+    dropped, splits = [], []
+    for pose_file, name, split in files:
         try:
             q, t = common.c2w_to_qt(common.read_matrix(pose_file, 4, 4), pose_file)
         except common.NonFinitePose:
             dropped.append(name)
             continue
         builder.add_values(0, name, t, q)
-    table = builder.build()
+        splits.append(split)
+    table = builder.build({"split": splits} if has_splits else None)
     if dropped:
         shown = ", ".join(dropped[:3]) + (", ..." if len(dropped) > 3 else "")
         table.warnings.append(f"{folder}: dropped {len(dropped)} frame(s) with non-finite poses ({shown})")
     return table
+
+
+def _tum_timestamp(name: str) -> float:
+    value = _number(name)
+    if value is None:
+        raise ValueError(f"timestamp is not a finite number: {name!r}")
+    return value
+
+
+def _read_tum(path: Path) -> PoseTable:
+    """TUM RGB-D ``timestamp tx ty tz qx qy qz qw``, frames named by the timestamp as written. A timestamp
+    given twice keeps its first row, with a warning naming both lines: the official fr2/desk ground
+    truth repeats one, and evo reads such files and associates the first of equal timestamps."""
+    return read_columns(path, TUM_FIELDS, repeat_key=_tum_timestamp)
+
+
+def timestamps(table: PoseTable) -> np.ndarray:
+    """The timestamps (seconds) of a table read as ``tum``."""
+    return np.array([float(n) for n in table.names], dtype=np.float64)
 
 
 # --------------------------------------------------------------------------- the registry
@@ -379,31 +463,34 @@ class Format:
     source: str
     read: Callable[[Path], PoseTable]
     sniff: Callable[[_Probe], int]
+    shape: Callable[[_Probe], tuple[int, str]] = _shape()
 
 
 FORMATS: dict[str, Format] = {f.name: f for f in (
     Format("poses", f"`{POSE_FIELDS}` per line, `#` comments", "camera-to-world, w-first",
            "this project (transcamp/posefile.py)",
-           read_poses, _table_sniffer(POSE_FIELDS, 4, header=True)),
+           read_poses, _table_sniffer(POSE_FIELDS, 4, header=True), _shape(8)),
     Format("hloc", f"`{HLOC_FIELDS}` per line", "world-to-camera (COLMAP cam_from_world), w-first",
            "cvg/Hierarchical-Localization hloc/localize_sfm.py (results writer), hloc/pipelines/Cambridge/utils.py"
            " (evaluate: centre -R^T t)",
-           lambda p: read_columns(p, HLOC_FIELDS, WORLD_TO_CAMERA), _table_sniffer(HLOC_FIELDS, 1)),
+           lambda p: read_columns(p, HLOC_FIELDS, WORLD_TO_CAMERA), _table_sniffer(HLOC_FIELDS, 1), _shape(8)),
     Format("ace", f"`{ACE_FIELDS}` per line", "world-to-camera (inverse of the estimate), w-first",
            "nianticlabs/ace test_ace.py (pose_log)",
-           lambda p: read_columns(p, ACE_FIELDS, WORLD_TO_CAMERA), _table_sniffer(ACE_FIELDS, 1, integer_last=True)),
+           lambda p: read_columns(p, ACE_FIELDS, WORLD_TO_CAMERA), _table_sniffer(ACE_FIELDS, 1, integer_last=True),
+           _shape(11)),
     Format("dsacstar", f"`{DSACSTAR_FIELDS}` per line (`%f`)", "world-to-camera (inverse of the estimate), w-first",
            "vislearn/dsacstar test.py (pose_log)",
-           lambda p: read_columns(p, DSACSTAR_FIELDS, WORLD_TO_CAMERA), _table_sniffer(DSACSTAR_FIELDS, 1)),
+           lambda p: read_columns(p, DSACSTAR_FIELDS, WORLD_TO_CAMERA), _table_sniffer(DSACSTAR_FIELDS, 1),
+           _shape(10)),
     Format("colmap", "`images.txt` (`IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` + points line), `images.bin`"
            " or a model folder", "world-to-camera, w-first (centre -R^T t)",
            "colmap/colmap doc/format.rst (images.txt)",
-           _read_colmap, _sniff_colmap),
+           _read_colmap, _sniff_colmap, _shape(names=("images.txt",))),
     Format("kapture", f"`sensors/trajectories.txt` (`{KAPTURE_TRAJECTORY_FIELDS}`) + `records_camera.txt`"
            " (+ `rigs.txt`)", "world-to-device, w-first (as COLMAP)",
            "naver/kapture kapture_format.adoc, kapture/io/csv.py (trajectories_to_file),"
            " kapture/core/Trajectories.py (rigs_remove)",
-           _read_kapture, _sniff_kapture),
+           _read_kapture, _sniff_kapture, _shape(9, ",", names=("trajectories.txt",))),
     Format("7scenes", "folder of `frame-XXXXXX.pose.txt` 4x4 matrices (or a DSAC*/ACE `poses/` folder)",
            "camera-to-world",
            "7-Scenes dataset; vislearn/dsacstar README.md (Data Structure), datasets/setup_7scenes.py",
@@ -411,15 +498,15 @@ FORMATS: dict[str, Format] = {f.name: f for f in (
     Format("cambridge", "`dataset_*.txt`: 3 header lines, then `path X Y Z W P Q R`",
            "camera centre + world-to-camera rotation, w-first (VisualSFM)",
            "Cambridge Landmarks; vislearn/dsacstar datasets/setup_cambridge.py (t = -R c)",
-           _read_cambridge, _sniff_cambridge),
+           _read_cambridge, _sniff_cambridge, _shape(names=("dataset_train.txt", "dataset_test.txt"))),
     Format("kitti", "12 numbers per line: a row-major 3x4 matrix; frames named `000000`, `000001`, ...",
            "camera-to-world (left camera to first frame)",
            "KITTI odometry devkit readme; MichaelGrupp/evo evo/tools/file_interface.py (read_kitti_poses_file)",
-           _read_kitti, _sniff_kitti),
+           _read_kitti, _sniff_kitti, _shape(12)),
     Format("tum", f"`{TUM_FIELDS}` per line, `#` comments; frames named by the timestamp as written",
            "camera-to-world, w-last", "TUM RGB-D file formats; MichaelGrupp/evo evo/tools/file_interface.py"
            " (read_tum_trajectory_file)",
-           lambda p: read_columns(p, TUM_FIELDS), _table_sniffer(TUM_FIELDS, 4, numeric_name=True, header=True)),
+           _read_tum, _sniff_tum, _shape(8, numeric_name=True, names=(".tum",))),
 )}
 FORMAT_CHOICES = [AUTO, *FORMATS]
 
@@ -440,15 +527,28 @@ def _layouts(names: list[str]) -> str:
 
 
 def detect(path, option: str = "--format") -> str:
-    """The one format that fits ``path``; an error naming the choices when none or several do."""
-    path = Path(path)
+    """The one format that fits ``path``; an error naming the choices when none or several do.
+
+    Where no format fits every line but the file's name or field count shows exactly one (see
+    :func:`_shape`), that format is returned, so that reading it reports the precise line error.
+    """
+    return _detect(Path(path), option)[0]
+
+
+def _detect(path: Path, option: str) -> tuple[str, str]:
+    """``(format, how it was told)``, for :func:`detect` and the messages of :func:`read_table`."""
     probe = _probe(path)
     found = _candidates(probe)
     if len(found) == 1:
-        return found[0]
+        return found[0], "detected"
     if found:
         raise TransCampError(f"{path}: the format is ambiguous, it could be {' or '.join(found)} "
                              f"({_layouts(found)}); pass {option} {found[0]} (or another)")
+    shapes = {name: fmt.shape(probe) for name, fmt in FORMATS.items()}
+    best = max(level for level, _ in shapes.values())
+    shown = [name for name, (level, _) in shapes.items() if level == best > NO]
+    if len(shown) == 1:
+        return shown[0], f"detected by {shapes[shown[0]][1]}"
     what = f" (its first data line has {len(probe.rows[0])} fields)" if probe.rows else ""
     raise TransCampError(f"{path}: cannot tell the pose format{what}; pass {option} (one of {', '.join(FORMATS)})")
 
@@ -470,17 +570,20 @@ def read_table(path, fmt: str = AUTO, option: str = "--format") -> tuple[PoseTab
     if not path.exists():
         raise TransCampError(f"{path}: no such file or folder")
     detected = fmt == AUTO
+    how = ""
     if detected:
-        fmt = detect(path, option)
+        fmt, how = _detect(path, option)
     if fmt not in FORMATS:
         raise TransCampError(f"unknown {option} {fmt!r}: choose from {', '.join(FORMAT_CHOICES)}")
     try:
         table = FORMATS[fmt].read(path)
     except TransCampError as exc:
-        how = f"{fmt} (detected)" if detected else fmt
         hint = "" if detected else _looks_like(path, fmt, option)
-        raise TransCampError(f"{how}: {exc}{hint}") from None
-    if not detected and fmt not in candidates(path):
+        raise TransCampError(f"{fmt} ({how}): {exc}{hint}" if how else f"{fmt}: {exc}{hint}") from None
+    if how.startswith("detected by"):
+        table.warnings.append(f"{path}: read as {fmt}, {how} (its lines do not all fit any layout); "
+                              f"pass {option} {fmt} to confirm")
+    elif not detected and fmt not in candidates(path):
         hint = _looks_like(path, fmt, option)
         if hint:
             table.warnings.append(f"{path}: read as {fmt}{hint}")

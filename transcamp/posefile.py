@@ -15,11 +15,12 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from transcamp.errors import TransCampError
-from transcamp.io import write_atomic_text
+from transcamp.io import OutputKind, write_atomic_text
 from transcamp.poses import quat_canonical, quat_inverse, quat_normalize, quat_to_matrix
 
 UNIT_TOLERANCE = 1e-3
@@ -30,6 +31,8 @@ ZERO_NORM = 1e-8
 
 POSE_FIELDS = "name tx ty tz qw qx qy qz"
 BOM = "\ufeff"
+POSES_FILE = OutputKind("a poses file", marker=f"# {POSE_FIELDS}")
+"""What ``localize`` and ``convert`` may replace (``io.check_output``): a file :func:`write_poses` wrote."""
 
 # How a file stores a pose; TableBuilder converts each to camera-to-world.
 CAMERA_TO_WORLD = "camera-to-world"
@@ -91,17 +94,24 @@ class TableBuilder:
 
     ``convention`` (one of :data:`CONVENTIONS`) says how the added values are stored; validation
     (finite values, non-zero quaternions, unit norm report, unique names) sees them as written.
+    A name given twice is an error, unless ``repeat_key`` is given: then rows whose
+    ``repeat_key(name)`` was seen before are left out, keeping the first, with a warning naming both
+    lines (TUM: a repeated timestamp). ``repeat_key`` raises ``ValueError`` for a name it refuses.
     """
 
-    def __init__(self, path: Path, convention: str = CAMERA_TO_WORLD):
+    def __init__(self, path: Path, convention: str = CAMERA_TO_WORLD,
+                 repeat_key: Callable[[str], object] | None = None):
         if convention not in CONVENTIONS:
             raise ValueError(f"unknown pose convention {convention!r}")
         self.path = path
         self.convention = convention
+        self.repeat_key = repeat_key
         self.names: list[str] = []
         self.values: list[list[float]] = []
         self.lines: list[int] = []
         self.first_line: dict[str, int] = {}
+        self.first_row: dict[object, int] = {}
+        self.repeats: list[tuple[int, int, bool]] = []  # (line, first line, same values)
         self.normalized: list[tuple[int, float]] = []
 
     def error(self, line: int, message: str) -> TransCampError:
@@ -131,10 +141,20 @@ class TableBuilder:
         norm = math.sqrt(sum(v * v for v in values[3:]))
         if norm < ZERO_NORM:
             raise self.error(line, f"quaternion has zero norm ({' '.join(f'{v:g}' for v in values[3:])})")
+        if self.repeat_key is not None:
+            try:
+                key = self.repeat_key(name)
+            except ValueError as exc:
+                raise self.error(line, str(exc)) from None
+            if key in self.first_row:
+                row = self.first_row[key]
+                self.repeats.append((line, self.lines[row], self.values[row] == values))
+                return
+            self.first_row[key] = len(self.names)
+        elif name in self.first_line:
+            raise self.error(line, f"duplicate name {name!r} (first on line {self.first_line[name]})")
         if abs(norm - 1.0) > UNIT_TOLERANCE:
             self.normalized.append((line, norm))
-        if name in self.first_line:
-            raise self.error(line, f"duplicate name {name!r} (first on line {self.first_line[name]})")
         self.first_line[name] = line
         self.names.append(name)
         self.values.append(values)
@@ -157,6 +177,13 @@ class TableBuilder:
             more = f" and {unlisted} more" if unlisted > 0 else ""
             warnings.append(f"{self.path}: normalised {len(self.normalized)} non-unit quaternion(s) "
                             f"on line(s) {listed}{more}")
+        if self.repeats:
+            listed = ", ".join(f"{ln} repeats {first} ({'the same pose' if same else 'another pose'})"
+                               for ln, first, same in self.repeats[:_MAX_LISTED])
+            unlisted = len(self.repeats) - _MAX_LISTED
+            more = f" and {unlisted} more" if unlisted > 0 else ""
+            warnings.append(f"{self.path}: kept the first row of {len(self.repeats)} repeated frame(s), line "
+                            f"{listed}{more}")
         return PoseTable(names=self.names, q=q, t=t, source=str(self.path),
                          lines=self.lines, normalized_lines=[ln for ln, _ in self.normalized],
                          warnings=warnings, extra=extra or {})
@@ -179,19 +206,20 @@ def read_text(path) -> tuple[Path, str]:
     return path, text.removeprefix(BOM)
 
 
-def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD) -> PoseTable:
+def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD,
+                 repeat_key: Callable[[str], object] | None = None) -> PoseTable:
     """Read a whitespace table of one pose per line whose columns ``fields`` names.
 
     The first column is the frame name; ``tx ty tz`` and ``qw qx qy qz`` may stand in any order
     (``"timestamp tx ty tz qx qy qz qw"`` reads a w-last file); other named columns must be
     present and are ignored. Blank lines and ``#`` comments (whole line, or from a ``#`` token
-    to the end) are skipped.
+    to the end) are skipped. ``repeat_key``: see :class:`TableBuilder`.
     """
     columns = fields.split()
     t_cols = [columns.index(c) for c in _T_COLUMNS]
     q_cols = [columns.index(c) for c in _Q_COLUMNS]
     path, text = read_text(path)
-    builder = TableBuilder(path, convention)
+    builder = TableBuilder(path, convention, repeat_key)
     labels = list(_T_COLUMNS + _Q_COLUMNS)
     for lineno, raw in enumerate(text.splitlines(), start=1):
         tokens = raw.split()

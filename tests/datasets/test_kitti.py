@@ -49,8 +49,39 @@ def test_official_layout_and_bad_input(tmp_path):
     with pytest.raises(TransCampError, match=r"07.txt:4: pose has non-finite values"):
         load_dataset("kitti", tmp_path, scene="07")
     pose_file.write_text("\n".join(lines[:3]) + "\n")
-    with pytest.raises(TransCampError, match=r"has 3 poses but .*image_0 has 4 images"):
+    with pytest.raises(TransCampError, match=r"image_0/000003.png has no pose line: .*07.txt has 3 poses, .*image_0 "
+                                             r"has 4 images"):
         load_dataset("kitti", tmp_path, scene="07")
+
+
+def test_images_are_matched_to_pose_lines_by_frame_number(tmp_path):
+    """Line i of the poses file is the image %06d.png of index i: a lost frame plus an extra image (same
+    count) is refused naming the image, not read with every later frame shifted by one pose."""
+    write_official(tmp_path, n=6)
+    images = tmp_path / "sequences" / "07" / "image_0"
+    (images / "000002.png").rename(images / "000006.png")
+    with pytest.raises(TransCampError, match=r"^kitti: .*image_0/000006.png has no pose line: .*07.txt has 6 poses, "
+                                             r".*has 6 images \(1 frame\(s\) without an image, 1 image\(s\) past"):
+        load_dataset("kitti", tmp_path, scene="07")
+    (images / "000006.png").unlink()
+    with pytest.raises(TransCampError, match=r"^kitti: .*image_0/000002.png is missing \(pose line 3\): .*6 poses"):
+        load_dataset("kitti", tmp_path, scene="07")
+    cv2.imwrite(str(images / "000002.jpg"), np.zeros((4, 12), np.uint8))
+    cv2.imwrite(str(images / "000003.jpg"), np.zeros((4, 12), np.uint8))
+    with pytest.raises(TransCampError, match=r"000003.(png|jpg) and 000003.(png|jpg) are both frame 3"):
+        load_dataset("kitti", tmp_path, scene="07")
+    (images / "000003.jpg").rename(images / "left.png")
+    with pytest.raises(TransCampError, match=r"image_0/left.png is not named by its frame number"):
+        load_dataset("kitti", tmp_path, scene="07")
+    (images / "left.png").unlink()
+    for i in range(6):  # unpadded names sort as 0, 1, 10, 11, 2, ...: the number decides
+        next(images.glob(f"{i:06d}.*")).unlink()
+    for i in range(12):
+        cv2.imwrite(str(images / f"{i}.png"), np.zeros((4, 12), np.uint8))
+    (tmp_path / "poses" / "07.txt").write_text("".join(f"1 0 0 0 0 1 0 0 0 0 1 {i}\n" for i in range(12)))
+    (images.parent / "times.txt").unlink()
+    ds = load_dataset("kitti", tmp_path, scene="07")
+    assert [(f.name, f.index, f.t[2]) for f in ds.frames][9:] == [(f"image_0/{i}.png", i, i) for i in (9, 10, 11)]
 
 
 def test_times_and_calib_errors(tmp_path):

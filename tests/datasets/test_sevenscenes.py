@@ -134,3 +134,22 @@ def test_truncated_image_is_unreadable(tmp_path):
     with pytest.warns(DatasetWarning, match="unreadable images skipped: 1"):
         ds = load_dataset("7scenes", tmp_path, skip_unreadable=True)
     assert ds.skipped == ["seq-01/frame-000002.color.png"] and len(ds.frames) == 5
+
+
+def test_empty_sequence_and_missing_pose_file_are_named(tmp_path):
+    """A listed sequence folder without frames, or a colour image without its pose.txt, is an error
+    naming the folder or file, not frames left out without a word."""
+    write_scene(tmp_path, seqs=(1, 2, 3), train=(1, 3))
+    for f in (tmp_path / "seq-03").iterdir():
+        f.unlink()
+    with pytest.raises(TransCampError, match=r"^7scenes: .*seq-03 holds no frame-XXXXXX.pose.txt files"):
+        load_dataset("7scenes", tmp_path)
+    (tmp_path / "TrainSplit.txt").write_text("sequence1\n")
+    (tmp_path / "seq-03").rmdir()
+    assert len(load_dataset("7scenes", tmp_path).frames) == 6
+    (tmp_path / "seq-02/frame-000001.pose.txt").unlink()
+    with pytest.raises(TransCampError, match=r"^7scenes: .*seq-02/frame-000001.pose.txt is missing \(its image "
+                                             r"frame-000001.color.png is there\)"):
+        load_dataset("7scenes", tmp_path)
+    with pytest.raises(TransCampError, match=r"seq-02/frame-000001.pose.txt is missing"):
+        load_dataset("7scenes", tmp_path, split_every=2)

@@ -7,9 +7,12 @@ Pose convention: one row-major 3x4 **camera-to-world** matrix per line of the le
 (camera 0; OpenCV axes, metres; first pose = identity). Intrinsics: ``P0`` of ``calib.txt``
 (``P0: ...`` or the first bare line of 12 numbers) for ``image_0``/``image_l``. For the left colour
 camera ``image_2`` K is ``P2``'s and each pose is moved to camera 2's centre (``P2 = K [I | t]`` of
-the rectified rig: the centre is ``-t`` in camera 0's axes, a few centimetres to the side). Images are
-matched to poses by order (sorted by name); a different count is an error. ``times.txt`` holds one
-timestamp (seconds) per line. No official split: every 5th frame is test.
+the rectified rig: the centre is ``-t`` in camera 0's axes, a few centimetres to the side). Line ``i`` of
+the poses file is frame ``i``, the image ``%06d.png`` (as the devkit reads them): images are matched to
+poses by the number in their name, and an image without a pose line, a pose line without its image or a
+name that is not a frame number is an error naming the image (the official sequences hold every frame,
+so a gap means a lost or an extra file, never a frame to skip). ``times.txt`` holds one timestamp
+(seconds) per line. No official split: every 5th frame is test.
 """
 
 from __future__ import annotations
@@ -96,6 +99,31 @@ def read_times(path: Path) -> list[float]:
     return out
 
 
+def frame_images(image_dir: Path, pose_file: Path, count: int) -> list[Path]:
+    """The image of each pose line ``0 .. count-1`` of ``pose_file``: ``image_dir/%06d.png`` (or ``.jpg``),
+    matched by the number in the name. Any other name, a second image of one frame, an image without a
+    pose line or a pose line without an image is an error naming the image and both counts."""
+    by_index: dict[int, Path] = {}
+    for image in sorted(p for p in image_dir.iterdir() if p.suffix.lower() in (".png", ".jpg")):
+        stem = image.stem
+        if not (stem.isascii() and stem.isdigit()):
+            raise TransCampError(f"kitti: {image} is not named by its frame number: the poses of {pose_file} "
+                                 "are the images 000000.png, 000001.png, ... in line order")
+        index = int(stem)
+        if index in by_index:
+            raise TransCampError(f"kitti: {image} and {by_index[index].name} are both frame {index}; keep one")
+        by_index[index] = image
+    extra = sorted(i for i in by_index if i >= count)
+    lacking = [i for i in range(count) if i not in by_index]
+    if extra or lacking:
+        which = (f"{by_index[extra[0]]} has no pose line" if extra
+                 else f"{image_dir / f'{lacking[0]:06d}.png'} is missing (pose line {lacking[0] + 1})")
+        raise TransCampError(f"kitti: {which}: {pose_file} has {count} poses, {image_dir} has {len(by_index)} "
+                             f"images ({len(lacking)} frame(s) without an image, {len(extra)} image(s) past the "
+                             "last pose); the poses are the images 000000.png, 000001.png, ... in line order")
+    return [by_index[i] for i in range(count)]
+
+
 def _layout(root: Path, scene: str | None) -> tuple[Path, Path, Path]:
     """(poses file, calib file, sequence folder)."""
     if scene:
@@ -114,10 +142,8 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
     image_dir = next((seq_dir / d for d in IMAGE_DIRS if (seq_dir / d).is_dir()), None)
     if image_dir is None:
         raise TransCampError(f"kitti: no image folder ({', '.join(IMAGE_DIRS)}) in {seq_dir}")
-    images = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in (".png", ".jpg"))
     poses = read_poses(pose_file)
-    if len(images) != len(poses):
-        raise TransCampError(f"kitti: {pose_file} has {len(poses)} poses but {image_dir} has {len(images)} images")
+    images = frame_images(image_dir, pose_file, len(poses))
     times = None
     if (seq_dir / "times.txt").exists():
         times = read_times(seq_dir / "times.txt")

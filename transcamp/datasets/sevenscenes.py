@@ -7,7 +7,8 @@ Layout: ``SCENE/seq-XX/frame-XXXXXX.color.png`` (or ``.color.jpg``) with
 camera; the colour camera sits a few centimetres from it and the two were never calibrated, so,
 as DSAC*, ACE and hloc do, the poses are used as the colour camera's. Poses with non-finite values
 (a few official frames hold ``inf``) are dropped with a counted warning. A sequence listed in both
-split files is an error. Intrinsics: the colour camera's as the field reads them,
+split files, a sequence folder without frames and a colour image without its ``pose.txt`` are errors
+naming the file or folder (every official frame has both). Intrinsics: the colour camera's as the field reads them,
 :data:`COLOR_K` (fx = fy = 525, cx = 320, cy = 240 at 640x480; DSAC*/ACE ``setup_7scenes.py``,
 hloc), scaled to the size of the images on disk; 585 (:data:`DEPTH_K`) is the depth camera's
 focal length. ``SCENE/intrinsics.txt`` (a 3x3 matrix of the images as stored) overrides it.
@@ -30,6 +31,8 @@ DEPTH_K = common.pinhole(585.0, 585.0, 320.0, 240.0)  # the depth camera (Kinect
 DEFAULT_SPLIT_EVERY = None  # official TrainSplit.txt / TestSplit.txt
 _SEQ_RE = re.compile(r"^sequence(\d+)$")
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
+_COLOR_RE = re.compile(r"^frame-(\d+)\.color\.(?:png|jpg)$")
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 
 
 def scene_dir(root: Path, scene: str | None) -> Path:
@@ -50,36 +53,54 @@ def _sequence_name(entry: str, path: Path) -> str:
     return f"seq-{int(m.group(1)):02d}"
 
 
+def read_splits(folder: Path, on_disk: set[str], missing_hint: str = "or pass --split-every K") -> dict[str, str]:
+    """``seq-XX -> "train" | "test"`` from ``TrainSplit.txt`` and ``TestSplit.txt``; a missing file
+    (``missing_hint`` says what to do), a sequence in both or one that is not in ``on_disk`` is an
+    error naming the file and line."""
+    listed: dict[str, dict[str, str]] = {}
+    for split, fname in SPLIT_FILES.items():
+        path = folder / fname
+        if not path.exists():
+            raise TransCampError(f"7scenes: {path} is missing ({missing_hint})")
+        listed[split] = {_sequence_name(e, path): f"{path}:{i}" for i, e in read_sequence_entries(path)}
+    check_disjoint(listed)
+    for split, fname in SPLIT_FILES.items():
+        check_sequences_exist({split: list(listed[split])}, on_disk, f"7scenes {folder / fname}")
+    return {seq: split for split, seqs in listed.items() for seq in seqs}
+
+
+def sequence_frames(seq_dir: Path) -> list[tuple[int, Path, Path]]:
+    """``(index, pose file, colour image)`` of each frame of a ``seq-XX`` folder, by name. The image is
+    ``.color.png``, else ``.color.jpg`` (it may be missing: readers that open it check). A folder
+    without pose files, or a colour image without its pose file, is an error naming it."""
+    poses = {p.name[: -len(".pose.txt")]: p for p in seq_dir.glob("frame-*.pose.txt") if _FRAME_RE.match(p.name)}
+    for image in sorted(seq_dir.glob("frame-*.color.*")):
+        stem = image.name.split(".", 1)[0]
+        if _COLOR_RE.match(image.name) and stem not in poses:
+            raise TransCampError(f"7scenes: {seq_dir / f'{stem}.pose.txt'} is missing (its image {image.name} "
+                                 "is there); every frame needs its pose")
+    if not poses:
+        raise TransCampError(f"7scenes: {seq_dir} holds no frame-XXXXXX.pose.txt files (unzip its seq-XX.zip "
+                             "there, or remove the folder and its split entry)")
+    out = []
+    for stem, pose_path in sorted(poses.items()):
+        image = common.first_existing([seq_dir / f"{stem}.color{ext}" for ext in (".png", ".jpg")])
+        out.append((int(_FRAME_RE.match(pose_path.name).group(1)), pose_path, image))
+    return out
+
+
 def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
          official_split: bool = True) -> Dataset:
     folder = scene_dir(Path(root), scene)
     K_file = folder / "intrinsics.txt"
     K_given = common.check_intrinsics(common.read_matrix(K_file, 3, 3), str(K_file)) if K_file.exists() else None
     on_disk = {p.name for p in folder.glob("seq-*") if p.is_dir()}
-    if official_split:
-        split_of: dict[str, str] = {}
-        listed: dict[str, dict[str, str]] = {}
-        for split, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
-            path = folder / fname
-            if not path.exists():
-                raise TransCampError(f"7scenes: {path} is missing (or pass --split-every K)")
-            listed[split] = {_sequence_name(e, path): f"{path}:{i}" for i, e in read_sequence_entries(path)}
-            split_of.update({s: split for s in listed[split]})
-        check_disjoint(listed)
-        for split, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
-            check_sequences_exist({split: list(listed[split])}, on_disk, f"7scenes {folder / fname}")
-    else:
-        split_of = {s: "" for s in on_disk}
+    split_of = read_splits(folder, on_disk) if official_split else {s: "" for s in on_disk}
     frames: list[Frame] = []
     skipped: list[str] = []
     dropped: list[str] = []
     for seq in sorted(split_of):
-        for pose_path in sorted((folder / seq).glob("frame-*.pose.txt")):
-            m = _FRAME_RE.match(pose_path.name)
-            if not m:
-                continue
-            stem = pose_path.name[: -len(".pose.txt")]
-            image = common.first_existing([folder / seq / f"{stem}.color{ext}" for ext in (".png", ".jpg")])
+        for index, pose_path, image in sequence_frames(folder / seq):
             name = f"{seq}/{image.name}"
             pose = common.read_matrix_pose(pose_path, image, name, skip_unreadable, skipped, dropped)
             if pose is None:
@@ -87,7 +108,7 @@ def read(root: Path, scene: str | None = None, skip_unreadable: bool = False,
             q, t, size = pose
             K = K_given.copy() if K_given is not None else common.scale_intrinsics(
                 COLOR_K, COLOR_SIZE, size, f"7scenes colour intrinsics (640x480) for {folder}", image)
-            frames.append(Frame(name=name, image=image, q=q, t=t, sequence=seq, index=int(m.group(1)),
+            frames.append(Frame(name=name, image=image, q=q, t=t, sequence=seq, index=index,
                                 split=split_of[seq], K=K))
     common.warn_left_out("frames dropped for non-finite poses", dropped, folder)
     common.warn_left_out("unreadable images skipped", skipped, folder)

@@ -17,6 +17,13 @@ A network that matches its anchors (``model.anchor_geometry``) gets its anchor b
 training frames' features) written beside the export (``<key>.bank.npy``), so that the anchors
 are retrieved and matched without torch as well (``anchors.query_anchors``).
 
+The cache is checked, not trusted (``model.runtime.read_cached``): ``<key>.json``, written last,
+holds the key and the sha256 of the export and its bank, and the ONNX model carries the key in
+its metadata (``KEY_PROP``), so that a file copied from another run is recognised even with its
+sidecar. Whatever fails the check (a missing sidecar, another key, other bytes) is one warning
+line, deleted and exported again: a damaged cache never changes a pose. The folder is private
+and the files 0600 (``io.private_dir``).
+
 Localize runs the network in PyTorch instead (:func:`why_not`) on a GPU, for a fine-tuned
 backbone, for the retrieval baseline, with ``--refine`` or a ``--correction-*`` option, when the
 backbone runtime is not ONNX Runtime, or when onnxruntime is not installed.
@@ -26,6 +33,7 @@ backbone runtime is not ONNX Runtime, or when onnxruntime is not installed.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from pathlib import Path
 
@@ -35,13 +43,23 @@ import yaml
 from transcamp.config import cache_root, fine_tunes
 from transcamp.errors import TransCampError
 from transcamp.hardware import surely_cpu
-from transcamp.model.runtime import installed, onnx_session, requested_runtime
+from transcamp.model.runtime import (
+    StaleCache,
+    cache_folder,
+    discard,
+    installed,
+    onnx_session,
+    read_cached,
+    requested_runtime,
+    write_cached,
+)
 from transcamp.preprocess import PoseNormalizer
 from transcamp.runs import Run
 
 EXPORT_VERSION = 1  # part of the cache key: bump when export.ExportedNetwork's inputs or outputs change
 RUN_FILES = ("checkpoint.pt", "config.yaml", "normalizer.json")
 ONNX_DTYPES = {"tensor(float)": np.float32, "tensor(int64)": np.int64, "tensor(bool)": np.bool_}
+KEY_PROP = "transcamp_key"  # the ONNX metadata entry naming the run key an export was made for
 
 
 def networks_dir() -> Path:
@@ -62,6 +80,34 @@ def network_path(run_dir: str | Path) -> Path:
 def bank_path(path: Path) -> Path:
     """The anchor bank written beside the export ``path`` (features ``[M,C]`` of the training frames)."""
     return path.with_name(f"{path.stem}.bank.npy")
+
+
+def sidecar_path(path: Path) -> Path:
+    """The sidecar of the export ``path``: its key and the sha256 of the export and its bank."""
+    return path.with_suffix(".json")
+
+
+def export_files(path: Path) -> list[Path]:
+    """Every file of the cached export ``path`` (what is deleted when it fails its check)."""
+    return [path, bank_path(path), sidecar_path(path)]
+
+
+def write_network(path: Path, onnx_bytes: bytes, bank: np.ndarray | None = None) -> Path:
+    """Cache the network export ``onnx_bytes`` (checked against PyTorch) at ``path`` for the key
+    ``path.stem``, which is written into its metadata (``KEY_PROP``), with the anchor ``bank`` of a
+    network that matches its anchors, and then the sidecar with their digests (last)."""
+    import onnx  # (only where an export is written: torch is loaded then)
+
+    proto = onnx.load_model_from_string(onnx_bytes)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = KEY_PROP, path.stem
+    files = {path: proto.SerializeToString()}
+    if bank is not None:
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(bank, np.float32), allow_pickle=False)
+        files = {bank_path(path): buf.getvalue(), **files}
+    write_cached(sidecar_path(path), path.stem, files)
+    return path
 
 
 def read_run_config(run_dir: str | Path) -> dict | None:
@@ -111,9 +157,16 @@ class ExportedLocalizer:
     training = False
 
     def __init__(self, path: str | Path, threads: int = 1):
+        """The export cached at ``path``, once it passes its check (else :class:`StaleCache`)."""
         self.path = Path(path)
-        self._session = onnx_session(self.path, threads)
-        meta = self._session.get_modelmeta().custom_metadata_map.get("transcamp")
+        files = read_cached(sidecar_path(self.path), self.path.stem)
+        if self.path.name not in files:
+            raise StaleCache(f"{sidecar_path(self.path)}: does not list {self.path.name}")
+        self._session = onnx_session(files[self.path.name], threads)
+        props = self._session.get_modelmeta().custom_metadata_map
+        if props.get(KEY_PROP) != self.path.stem:
+            raise StaleCache(f"{self.path}: exported for run key {props.get(KEY_PROP)!r}, not {self.path.stem!r}")
+        meta = props.get("transcamp")
         if meta is None:
             raise TransCampError(f"{self.path}: not a transcamp network export (no 'transcamp' metadata)")
         self.meta = json.loads(meta)
@@ -122,7 +175,10 @@ class ExportedLocalizer:
         self.anchor_geometry = "anchor_index" in self.inputs
         self.anchor_feat = None
         if self.anchor_geometry:
-            self.anchor_feat = np.load(bank_path(self.path), allow_pickle=False)
+            bank = bank_path(self.path).name
+            if bank not in files:
+                raise StaleCache(f"{sidecar_path(self.path)}: does not list the anchor bank {bank}")
+            self.anchor_feat = np.load(io.BytesIO(files[bank]), allow_pickle=False)
             if self.anchor_feat.shape[0] != self.meta["anchors"]["bank"]:
                 raise TransCampError(f"{bank_path(self.path)}: {self.anchor_feat.shape[0]} anchors, the export "
                                      f"has {self.meta['anchors']['bank']}")
@@ -166,7 +222,8 @@ class ExportedLocalizer:
 def load_exported_run(run_dir: Path, device: str = "auto", refine: bool = False,
                       correction: dict | None = None) -> Run | None:
     """The run in ``run_dir`` (a ``runs.Run``) whose model is its cached export, or None: no export
-    cached yet, or one of :func:`why_not`'s reasons (the caller then loads the run in PyTorch)."""
+    cached yet, one that fails its check (deleted, with a warning), a cache folder of another user,
+    or one of :func:`why_not`'s reasons (the caller then loads the run in PyTorch and exports it)."""
     cfg = read_run_config(run_dir)
     if cfg is None or why_not(cfg, device, refine, correction) is not None:
         return None
@@ -178,8 +235,13 @@ def load_exported_run(run_dir: Path, device: str = "auto", refine: bool = False,
     if not path.is_file():
         return None
     try:
+        cache_folder(path.parent)
+    except TransCampError:
+        return None  # (another user's folder: never read; the export in the PyTorch path says why)
+    try:
         model = ExportedLocalizer(path, int((cfg.get("train") or {}).get("threads") or 1))
-    except Exception:  # noqa: BLE001 - an unreadable cached export is written again by the PyTorch path
+    except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
+        discard(export_files(path), exc)
         return None
     meta = model.meta
     return Run(Path(run_dir), model, cfg, [normalizer], meta["variant"], int(meta["step"]), int(meta["feature_dim"]))

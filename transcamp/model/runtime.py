@@ -13,6 +13,13 @@ once to ONNX and run there; PyTorch stays the fallback and the runtime on CUDA (
   ``CACHE/backbones/<backbone>-<weights id>-v<EXPORT_VERSION>.onnx`` (``CACHE`` =
   ``$TRANSCAMP_CACHE`` or ``~/.cache/transcamp``), keyed by the backbone and a hash of its
   weights file, written atomically and checked against PyTorch once when written.
+* Cached exports (this backbone's, and the networks of ``transcamp.exported``) are checked, not
+  trusted: each is written with a sidecar JSON (written last) holding the key it was made for and
+  the sha256 of each of its files, recomputed whenever it is loaded (:func:`read_cached`); a
+  mismatch, a missing sidecar or a foreign key is one warning line, and the files are deleted and
+  made again. Their folders are private (``io.private_dir``), their files 0600, and an export in
+  progress is written under a name that a later command recognises and removes once its process
+  is dead (:func:`part_path`, :func:`cache_folder`), so that a killed command leaves nothing behind.
 * Features agree with PyTorch's to ``ATOL`` (absolute, on features of magnitude ~1-10; measured
   about 1e-5): caches filled by either runtime are interchangeable.
 """
@@ -22,7 +29,12 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import io
+import json
 import os
+import re
+import socket
+import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Callable
@@ -32,7 +44,7 @@ import numpy as np
 from ..config import BACKBONE_RUNTIMES, cache_root
 from ..errors import TransCampError
 from ..hardware import resolve_count
-from ..io import write_atomic_bytes, write_atomic_json
+from ..io import private_dir, write_atomic_bytes, write_atomic_json
 from ..lazy_torch import torch
 from .weights import BACKBONES, lite0_weights_path
 
@@ -44,6 +56,7 @@ ENV_THREADS = "TRANSCAMP_BACKBONE_THREADS"
 ATOL = 1e-4
 EXPORT_VERSION = 2
 OPSET = 17
+LEFTOVER_AGE_S = 3600  # a temporary export file this old is a leftover whatever its process
 
 
 def installed(runtime: str) -> bool:
@@ -165,7 +178,10 @@ class RuntimeBackbone:
 
             core = ov.Core()
             compiled = core.compile_model(core.read_model(data), "CPU",
-                                          {"INFERENCE_NUM_THREADS": self.threads, "PERFORMANCE_HINT": "LATENCY"})
+                                          {"INFERENCE_NUM_THREADS": self.threads, "PERFORMANCE_HINT": "LATENCY",
+                                           # (on a CPU with bfloat16 units OpenVINO would compute in bf16:
+                                           # features 0.1 off PyTorch's)
+                                           "INFERENCE_PRECISION_HINT": "f32"})
             self._request = compiled.create_infer_request()
         else:
             raise TransCampError(f"backbone.runtime: {runtime!r} runs no ONNX export (onnxruntime or openvino)")
@@ -211,17 +227,23 @@ def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable
                           threads: int = 1, folder: str | Path | None = None) -> RuntimeBackbone:
     """The backbone ``name``/``weights`` in ``runtime``, from the export cache in ``folder``.
 
-    ``build()`` gives the PyTorch backbone; it is only called when the export is missing (it is
-    then written and checked against PyTorch to ``ATOL``). Random weights are exported in memory.
+    ``build()`` gives the PyTorch backbone; it is only called when no cached export passes its
+    check (:func:`read_cached`; the export is then written and checked against PyTorch to
+    ``ATOL``). Random weights, and a folder that cannot be made private, are exported in memory.
     """
     wid = weights_id(name, weights)
     path = None if wid is None else Path(folder or export_dir()) / f"{name}-{wid}-v{EXPORT_VERSION}.onnx"
+    if path is not None:
+        try:
+            cache_folder(path.parent)
+        except TransCampError as exc:
+            warn_cache(f"{exc}; the backbone export is not cached")
+            path = None
     if path is not None and path.is_file():
         try:
-            return RuntimeBackbone(runtime, path, threads)
-        except Exception as exc:  # noqa: BLE001 - an unreadable cached export is made again
-            warnings.warn(f"{path}: cached backbone export unusable ({type(exc).__name__}: {exc}); exporting again",
-                          stacklevel=2)
+            return RuntimeBackbone(runtime, read_cached(path.with_suffix(".json"), path.stem)[path.name], threads)
+        except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
+            discard([path, path.with_suffix(".json")], exc)
     backbone = build()
     data = export_onnx_bytes(backbone)
     run = RuntimeBackbone(runtime, data, threads)
@@ -231,14 +253,135 @@ def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable
                              f"(> {ATOL:g}); use backbone.runtime=torch")
     if path is not None:
         try:
-            write_atomic_bytes(path, data)
-            write_atomic_json(path.with_suffix(".json"), {
-                "backbone": name, "weights": str(weights), "weights_id": wid, "opset": OPSET,
-                "torch": torch.__version__, "checked_with": runtime, "max_abs_difference": diff, "atol": ATOL})
+            write_cached(path.with_suffix(".json"), path.stem, {path: data}, backbone=name, weights=str(weights),
+                         weights_id=wid, opset=OPSET, torch=torch.__version__, checked_with=runtime,
+                         max_abs_difference=diff, atol=ATOL)
         except OSError as exc:
-            warnings.warn(f"{path}: cannot cache the backbone export ({exc}); it is made again next time",
-                          stacklevel=2)
+            warn_cache(f"{path}: cannot cache the backbone export ({exc}); it is made again next time")
     return run
+
+
+# --------------------------------------------------------------------------- cached exports: checked, private
+
+
+class StaleCache(TransCampError):
+    """Why cached files cannot be used (they are deleted and made again)."""
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_cached(sidecar: Path, key: str, files: dict[Path, bytes], **extra) -> None:
+    """Write the cached artefacts ``files`` (private, atomically, beside ``sidecar``) and then,
+    last, ``sidecar``: the ``key`` they were made for and the sha256 of each (plus ``extra``)."""
+    private_dir(sidecar.parent)
+    for path, data in files.items():
+        write_atomic_bytes(path, data, private=True)
+    write_atomic_json(sidecar, {"key": key, "sha256": {Path(p).name: sha256_hex(d) for p, d in files.items()},
+                                **extra}, private=True)
+
+
+def read_cached(sidecar: Path, key: str) -> dict[str, bytes]:
+    """The artefacts listed in ``sidecar`` (file name -> bytes), read once and checked against
+    it: made for ``key``, each file's sha256 as written. Raises :class:`StaleCache` saying why."""
+    try:
+        meta = json.loads(sidecar.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StaleCache(f"{sidecar}: no sidecar (the digests of the cached files)") from None
+    except (OSError, ValueError) as exc:
+        raise StaleCache(f"{sidecar}: unreadable sidecar ({type(exc).__name__})") from None
+    digests = meta.get("sha256") if isinstance(meta, dict) else None
+    if not isinstance(digests, dict) or not digests:
+        raise StaleCache(f"{sidecar}: not a sidecar of cached files (no sha256 table)")
+    if meta.get("key") != key:
+        raise StaleCache(f"{sidecar}: made for key {meta.get('key')!r}, not {key!r}")
+    out = {}
+    for name, digest in digests.items():
+        if not isinstance(name, str) or Path(name).name != name:
+            raise StaleCache(f"{sidecar}: lists {name!r}, not a file beside it")
+        try:
+            data = (sidecar.parent / name).read_bytes()
+        except OSError as exc:
+            raise StaleCache(f"{sidecar.parent / name}: cannot read it ({exc.strerror or exc})") from None
+        if sha256_hex(data) != digest:
+            raise StaleCache(f"{sidecar.parent / name}: its sha256 differs from the one recorded in {sidecar.name}")
+        out[name] = data
+    return out
+
+
+def warn_cache(message: str) -> None:
+    """One warning line on stderr about a cache (a cache only costs time: the command goes on)."""
+    print(f"transcamp: warning: {message}", file=sys.stderr)
+
+
+def discard(paths: list[Path], why: BaseException | str) -> None:
+    """Warn in one line why the cached files ``paths`` cannot be used, and delete them."""
+    text = str(why).splitlines()[0] if str(why) else type(why).__name__
+    if not isinstance(why, (TransCampError, str)):  # (whose messages name the file)
+        text = f"{paths[0]}: cannot be loaded ({type(why).__name__}: {text})"
+    warn_cache(f"{text}; deleted, it is made again")
+    for path in paths:
+        path.unlink(missing_ok=True)
+
+
+HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:40] or "host"
+PART = re.compile(r"\.(?P<host>[A-Za-z0-9-]+)-(?P<pid>\d+)\.part(\.\w+)*$")  # (also io.atomic_path's temporary)
+
+
+def cache_folder(folder: Path) -> Path:
+    """``folder`` of cached exports, before one is read or written there: made private
+    (``io.private_dir``: a ``TransCampError`` when another user owns it), with the leftovers of
+    killed exports removed (:func:`remove_leftovers`)."""
+    remove_leftovers(private_dir(folder))
+    return Path(folder)
+
+
+def part_path(path: Path) -> Path:
+    """The temporary name an export to ``path`` is written to first, ``<stem>.<host>-<pid>.part<suffix>``:
+    :func:`remove_leftovers` recognises it, and ``io.atomic_path``'s temporary files of it
+    (``.<that name>.<random>.tmp``), once its process is dead."""
+    return path.with_name(f"{path.stem}.{HOST}-{os.getpid()}.part{path.suffix}")
+
+
+def _alive(pid: int) -> bool:
+    if os.name != "posix":  # (elsewhere os.kill terminates: such files go by their age alone)
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def remove_leftovers(folder: Path) -> list[Path]:
+    """Delete the temporary files of exports that will never finish: the files of
+    :func:`part_path` whose process is dead (on this host) or that are older than
+    ``LEFTOVER_AGE_S``, and ``io.write_atomic_*``'s other ``.tmp`` files older than that. Returns them."""
+    removed = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        part = PART.search(entry.name)
+        if part is None and not (entry.name.startswith(".") and entry.name.endswith(".tmp")):
+            continue
+        try:
+            old = now - entry.stat(follow_symlinks=False).st_mtime > LEFTOVER_AGE_S
+        except OSError:
+            continue
+        dead = part is not None and part["host"] == HOST and not _alive(int(part["pid"]))
+        if old or dead:
+            try:
+                os.unlink(entry.path)
+            except OSError:
+                continue
+            removed.append(Path(entry.path))
+    return removed
 
 
 def describe(runtime: str, threads: int) -> str:

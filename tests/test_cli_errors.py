@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 
 from transcamp import cli
@@ -53,3 +57,16 @@ def test_unknown_command_and_flag_exit_2(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err or argv[0] == "score"
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(synth_scene):
+    """``transcamp info ... | head``: the pipe's reader is gone before the JSON is printed (its read end
+    closed at once, for a deterministic test); the command stops as Unix tools do, without a traceback."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        done = subprocess.run([sys.executable, "-m", "transcamp", "info", "--format", "7scenes", "--root",
+                               str(synth_scene)], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert done.returncode == 141 and done.stderr == ""

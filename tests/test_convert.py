@@ -63,3 +63,15 @@ def test_convert_errors(tmp_path, capsys):
 def test_help_lists_convert(capsys):
     assert main([]) == 0
     assert "convert" in capsys.readouterr().out
+
+
+def test_convert_headerless_tum_by_its_extension(tmp_path, capsys):
+    """A `.tum` extension decides a TUM file without its header comment (otherwise poses or tum)."""
+    lines = write_tum(tmp_path / "gt.txt").read_text().splitlines()[2:]
+    (tmp_path / "traj.tum").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "poses.txt"
+    assert main(["convert", "--in", str(tmp_path / "traj.tum"), "--out", str(out)]) == 0
+    assert "as tum" in capsys.readouterr().out
+    table = read_poses(out)
+    i = table.index()["1305031102.175304"]
+    assert np.allclose(quat_matrix(table.q[i]), R_C2W, atol=1e-12) and np.allclose(table.t[i], CENTRE, atol=0)

@@ -61,3 +61,14 @@ def test_side_by_side_table():
     lines = table.splitlines()
     assert lines[0].split() == ["transcamp", "posenet"]
     assert lines[1].split()[-2:] == ["0.100", "0.300"] and "50.0" in lines[5]
+
+
+def test_demo_out_must_be_a_demo_folder(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    for out, needle in ((tmp_path / "file", "is a file, expected a folder"), (tmp_path / "mine", "holds 'notes.txt'")):
+        assert cli.main(["demo", "--fast", "--out", str(out), "--quiet", "--device", "cpu"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("transcamp demo: error: --out ") and needle in lines[0], lines
+    assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]

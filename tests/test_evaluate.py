@@ -73,7 +73,7 @@ def test_eval_skip_changes_the_windows(run_dir, tmp_path, capsys):
     assert not np.allclose(one.t, two.t)  # other windows, other graphs, other poses
     run = load_run(run_dir)   # every pair the skip-2 windows read was matched
     test = load_section(data_sections(run.config)[0]).split("test")
-    cache = GraphCache(graph_cache_dir(test, run.cache_dir()))
+    cache = GraphCache(graph_cache_dir(test, run.cache_dir()), frames=test)
     wanted = window_pairs(test, inference_windows(test, run.window_size, 2)[0])
     assert (run.window_size - 1) * 2 > neighbour_count(run.config["graph"])   # (beyond the training pairs)
     assert all(cache.has_pair(a, b) for a, b in wanted)

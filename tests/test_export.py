@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import tiny_run
+from test_outputs import NO_SPACE, full_disk  # noqa: F401 - the fixture, for request.getfixturevalue
 
 from transcamp import cli
 from transcamp.export import (
@@ -138,3 +139,34 @@ def test_export_with_backbone(run_dir, tmp_path, fmt):
 def test_export_errors(tmp_path, capsys):
     assert cli.main(["export", "--run", str(tmp_path), "--format", "onnx", "--out", str(tmp_path / "m.onnx")]) == 2
     assert "--run" in capsys.readouterr().err
+
+
+def test_export_replaces_its_out_only_once_checked(run_dir, tmp_path, monkeypatch, capsys, request):
+    import transcamp.export as export
+
+    fill = request.getfixturevalue("full_disk")
+
+    out = tmp_path / "m.onnx"
+    assert cli.main(["export", "--run", str(run_dir), "--format", "onnx", "--out", str(out), "--no-verify"]) == 0
+    good = out.read_bytes()
+    monkeypatch.setattr(export, "verify", lambda *a, **k: 1.0)  # the export disagrees with PyTorch
+    assert cli.main(["export", "--run", str(run_dir), "--format", "onnx", "--out", str(out)]) == 2
+    assert "nothing written" in capsys.readouterr().err
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(export, "verify", interrupted)
+    assert cli.main(["export", "--run", str(run_dir), "--format", "onnx", "--out", str(out)]) == 130
+    fill("m.onnx")
+    assert cli.main(["export", "--run", str(run_dir), "--format", "onnx", "--out", str(out), "--no-verify"]) == 2
+    assert capsys.readouterr().err.strip().endswith(f"error: cannot write {out}: {NO_SPACE}")
+    assert out.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]
+
+
+def test_a_retrieval_run_is_refused_in_one_line(tmp_path_factory, synth_scene, tmp_path, capsys):
+    run = tiny_run(tmp_path_factory, synth_scene, "retrieval")
+    assert cli.main(["export", "--run", str(run), "--format", "onnx", "--out", str(tmp_path / "r.onnx")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "variant retrieval has no network to export" in lines[0], lines
+    assert not list(tmp_path.iterdir())

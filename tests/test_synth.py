@@ -207,3 +207,42 @@ def test_cli(tmp_path, capsys):
     rc = main(["synth", "--out", str(out), "--sequences", "2", "--test-sequences", "2"])
     assert rc == 2
     assert "--test-sequences" in capsys.readouterr().err
+
+
+def test_out_holding_another_render_is_refused_unless_force(tmp_path, capsys):
+    small = dict(num_sequences=2, test_sequences=1, size=(32, 24), workers=1)
+    out = synth.synthesize(tmp_path / "scene", frames_per_sequence=3, **small)
+    frames = sorted(p.relative_to(out).as_posix() for p in out.rglob("frame-*"))
+    with pytest.raises(TransCampError, match="holds .* not only this render .*--force"):
+        synth.synthesize(out, frames_per_sequence=2, **small)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("frame-*")) == frames  # untouched
+    synth.synthesize(out, frames_per_sequence=3, **small)  # the same render again
+    synth.synthesize(out, frames_per_sequence=2, force=True, **small)
+    assert sorted(p.name for p in (out / "seq-01").iterdir()) == [
+        f"frame-00000{i}.{kind}" for i in range(2) for kind in ("color.png", "depth.png", "pose.txt")]
+    assert json.loads((out / "synth.json").read_text())["frames_per_sequence"] == 2
+    assert not (out / synth.PARTIAL).exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    assert main(["synth", "--out", str(mine), "--sequences", "2", "--frames", "1", "--width", "32", "--height",
+                 "24"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds 'notes.txt'" in err[0] and not (mine / "README.txt").exists()
+
+
+def test_a_render_cut_short_is_taken_up_again(tmp_path, monkeypatch):
+    small = dict(num_sequences=2, frames_per_sequence=2, test_sequences=1, size=(32, 24), workers=1)
+
+    def killed(job):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(synth, "_render_chunk", killed)
+        with pytest.raises(KeyboardInterrupt):
+            synth.synthesize(tmp_path / "scene", **small)
+    assert (tmp_path / "scene" / synth.PARTIAL).is_file() and not (tmp_path / "scene" / "synth.json").exists()
+    with pytest.raises(TransCampError, match="not only this render"):
+        synth.synthesize(tmp_path / "scene", seed=3, **small)
+    synth.synthesize(tmp_path / "scene", **small)
+    assert (tmp_path / "scene" / "synth.json").is_file()

@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-from transcamp.errors import TransCampError
+from transcamp.errors import TransCampError, one_line
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -107,7 +107,8 @@ DEFAULTS: dict[str, Any] = {
         "checkpoint_every": 500,
         "log_every": 10,
         "seed": 0,
-        "amp": False,
+        "amp": False,               # mixed precision on CUDA (on the CPU only with amp_cpu)
+        "amp_cpu": False,           # also autocast on the CPU (bfloat16): measured up to 10x slower there
         "amp_dtype": "bfloat16",
         "device": "auto",
         "threads": 1,               # PyTorch threads of the network (training, eval, localize); null: PyTorch's
@@ -151,7 +152,7 @@ DEFAULTS: dict[str, Any] = {
 DATA_KEYS = set(DEFAULTS["data"])
 
 BOOLEAN_KEYS = (("backbone", "train_bn"), ("graph", "unordered"), ("graph", "use_intrinsics"), ("graph", "two_view"),
-                ("optim", "nesterov"), ("train", "amp"))
+                ("optim", "nesterov"), ("train", "amp"), ("train", "amp_cpu"))
 
 
 # --------------------------------------------------------------------------- variant traits
@@ -299,7 +300,7 @@ def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise TransCampError(f"{path}: invalid YAML: {exc}") from exc
+        raise TransCampError(f"{path}: invalid YAML: {one_line(exc)}") from None
     except OSError as exc:
         raise TransCampError(f"{path}: cannot read: {exc}") from exc
     if data is None:
@@ -320,7 +321,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError as exc:
-        raise TransCampError(f"--set {text!r}: cannot parse value: {exc}") from exc
+        raise TransCampError(f"--set {text!r}: cannot parse value: {one_line(exc)}") from None
     if isinstance(value, str) and (value.lower() in ("nan", "inf", "-inf") or _SCI.match(value.strip())):
         value = float(value)
     return parts, value

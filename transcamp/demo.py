@@ -17,6 +17,10 @@ Stages, each skipped when its result is already in ``--out`` (so an interrupted 
 5. the side-by-side table (printed, ``OUT/table.txt``), ``OUT/summary.json`` (metrics, stage
    times), ``OUT/cdf.png`` (both methods, paper Fig. 4) and ``OUT/trajectory.png``.
 
+``--out`` must be new, empty or a demo's folder (holding only the entries above); ``--force``
+runs in any folder (writing only those entries). A demo folder of the other mode or seed is
+refused: its scene is another one.
+
 ``--fast`` is a much smaller version (a tiny scene, a few steps) that checks the plumbing.
 On CPU the demo runs PyTorch with ``--threads`` threads (default 1): on small, contended
 machines several OpenMP threads spin against each other and training gets many times slower.
@@ -40,6 +44,7 @@ from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
 from transcamp.hardware import resolve_device, single_threaded_children, usable_cores
+from transcamp.io import OutputKind, check_output, write_atomic_text
 from transcamp.metrics import json_safe
 from transcamp.plots import plot_cdf, plot_trajectory
 from transcamp.refine import RefineSettings
@@ -51,6 +56,8 @@ from transcamp.training.loop import train
 VARIANTS = ("transcamp", "posenet")
 REFINED = "transcamp+refine"  # the transcamp run, evaluated with --refine (shown beside the raw poses)
 BASELINE = "retrieval"        # nearest training image: no training, shown beside the networks
+DEMO_FOLDER = OutputKind("a demo's outputs", folder=True, names=(
+    "scene", "cache", "runs", "eval", "table.txt", "summary.json", "cdf.png", "trajectory.png"))
 
 SETTINGS = {
     "full": {"scene": {"num_sequences": 4, "frames_per_sequence": 100, "test_sequences": 1},
@@ -185,15 +192,16 @@ def _train_and_eval(configs: dict, out: Path, device: str, progress: bool, side,
 
 
 def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "auto", threads: int | None = 1,
-             seed: int = 0, progress: bool = True) -> dict:
-    """Run (or resume) the demo in ``out``; returns the summary written to ``out/summary.json``."""
+             seed: int = 0, progress: bool = True, force: bool = False) -> dict:
+    """Run (or resume) the demo in ``out``; returns the summary written to ``out/summary.json``.
+    ``force``: run in an ``out`` that holds other files too (:data:`DEMO_FOLDER`)."""
 
     if threads is not None:
         if threads < 1:
             raise TransCampError(f"--threads must be >= 1, got {threads}")
         torch.set_num_threads(threads)
     mode = "fast" if fast else "full"
-    out = Path(out)
+    out = check_output(out, "--out", DEMO_FOLDER, force=force)
     out.mkdir(parents=True, exist_ok=True)
     device = str(resolve_device(device))
     start = time.perf_counter()
@@ -261,8 +269,8 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
                                                   "recall", "num_frames")} for v, s in summaries.items()},
                "eval_dirs": {v: str(r.out_dir) for v, r in results.items()},
                "refine": {k: v for k, v in results[REFINED].summary["refine"].items() if k not in ("raw", "settings")}}
-    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
-    (out / "table.txt").write_text(table + "\n")
+    write_atomic_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    write_atomic_text(out / "table.txt", table + "\n")
     print()
     print(table)
     print()
@@ -287,10 +295,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="PyTorch CPU threads (default 1; see the module docs); 0 keeps PyTorch's default")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--force", action="store_true", help="run in an --out folder that holds other files too")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.threads < 0:
         raise TransCampError(f"--threads must be >= 0 (0: PyTorch's default), got {args.threads}")
-    run_demo(args.out, args.fast, args.device, args.threads or None, args.seed, progress=not args.quiet)
+    run_demo(args.out, args.fast, args.device, args.threads or None, args.seed, progress=not args.quiet,
+             force=args.force)
     return 0

@@ -11,6 +11,9 @@ Writes into ``--out`` (default ``RUN/eval-SPLIT``):
 * ``graph.png`` – one window's view graph before (``m_ij``) and after (final attention), for
   variants with graph-transformer layers (``--no-graph-plot`` skips it).
 
+``--out`` may be a new or empty folder or one holding only these files (an earlier eval); any
+other folder is refused unless ``--force`` (``transcamp.io.check_output``).
+
 With ``--refine`` (docs/refine.md) ``predictions.txt`` holds the refined poses and everything above
 scores them; ``predictions_raw.txt`` keeps the network's poses, ``refine.csv`` is the per-frame
 refine report (path taken, inliers, shift from the prior, time), ``metrics.json`` gains ``refine``
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 from dataclasses import dataclass, field
@@ -40,17 +44,20 @@ from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
 from transcamp.hardware import resolve_device
-from transcamp.io import check_output_dir
+from transcamp.io import OutputKind, check_output, write_atomic_text
 from transcamp.metrics import DEFAULT_THRESHOLDS, DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
 from transcamp.plots import plot_cdf, plot_trajectory
 from transcamp.posefile import read_poses, write_poses
 from transcamp.preprocess import PoseNormalizer
 from transcamp.refine import format_report
 from transcamp.refine.runs import check_refine, refine_run_predictions
-from transcamp.runs import load_run
+from transcamp.runs import RUN_FILES, load_run, run_folder
 from transcamp.score import format_summary
 
 SURVIVAL_SHARE = 0.5
+EVAL_FOLDER = OutputKind("an eval's outputs", folder=True, names=(
+    "predictions.txt", "ground_truth.txt", "metrics.json", "per_frame.csv", "cdf.png", "trajectory.png", "graph.png",
+    "predictions_raw.txt", "refine.csv"))
 
 
 @dataclass
@@ -187,7 +194,7 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
                  cache_dir: str | Path | None = None, thresholds=None, graph_plot: bool = True,
                  graph_window: int | None = None, data_index: int = 0, progress: bool = True,
                  label: str | None = None, skip: int | None = None, refine: bool | dict = False,
-                 correction: dict | None = None) -> EvalResult:
+                 correction: dict | None = None, force: bool = False) -> EvalResult:
     """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
 
     ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
@@ -195,15 +202,17 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
     ``refine``: refine the predictions against the map of the training views (a dict: ``refine``
     settings overriding the run's). ``correction``: ``{"scale": S, "threshold": T}`` for an
-    anchored run (:meth:`Run.set_correction`; None keeps the run's).
+    anchored run (:meth:`Run.set_correction`; None keeps the run's). ``force``: write into an
+    ``out_dir`` that holds other files (:data:`EVAL_FOLDER`).
     """
 
     if skip is not None and int(skip) < 1:
         raise TransCampError(f"--skip must be >= 1, got {skip}")
-    if out_dir is not None:
-        check_output_dir(out_dir, "--out")
-    device = resolve_device(device)
     run_dir = Path(run_dir)
+    folder = run_folder(run_dir, "--run")
+    out = check_output(out_dir if out_dir is not None else folder / f"eval-{split}", "--out", EVAL_FOLDER,
+                       [folder / n for n in RUN_FILES], force)
+    device = resolve_device(device)
     run = load_run(run_dir, device)
     shrink = run.set_correction(**(correction or {}))
     skip = run.skip if skip is None else int(skip)
@@ -218,7 +227,6 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
         q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], cache_dir=cache_dir,
                                               data_index=data_index, overrides=overrides, progress=progress,
                                               train_frames=ds.split("train"))
-    out = Path(out_dir) if out_dir is not None else run_dir / f"eval-{split}"
     out.mkdir(parents=True, exist_ok=True)
     names = [f.name for f in frames]
     units = ds.units
@@ -244,19 +252,20 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
                    split=split, skip=skip, graph=graph_statistics(extras, has_graph))
     if shrink:
         summary["correction"] = shrink
-    (out / "metrics.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
+    write_atomic_text(out / "metrics.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     te = np.array([r["translation_error"] for r in rows])
     re_deg = np.array([r["rotation_error_deg"] for r in rows])
     no_edge = np.asarray(extras["no_edge"], bool)
     te_raw = np.array([r["translation_error"] for r in raw_rows])
     re_raw = np.array([r["rotation_error_deg"] for r in raw_rows])
-    with open(out / "per_frame.csv", "w", newline="", encoding="utf-8") as fh:
-        writer = csv.writer(fh)
-        extra = ["raw_translation_error", "raw_rotation_error_deg", "refine_path"] if report is not None else []
-        writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"] + extra)
-        for k, (f, a, b, ne) in enumerate(zip(frames, te, re_deg, no_edge)):
-            more = [repr(float(te_raw[k])), repr(float(re_raw[k])), report.results[k].path] if report else []
-            writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)] + more)
+    buffer = io.StringIO(newline="")
+    writer = csv.writer(buffer)
+    extra = ["raw_translation_error", "raw_rotation_error_deg", "refine_path"] if report is not None else []
+    writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"] + extra)
+    for k, (f, a, b, ne) in enumerate(zip(frames, te, re_deg, no_edge)):
+        more = [repr(float(te_raw[k])), repr(float(re_raw[k])), report.results[k].path] if report else []
+        writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)] + more)
+    write_atomic_text(out / "per_frame.csv", buffer.getvalue())
     label = label or run.variant
     files = {"predictions": pred_path, "ground_truth": gt_path, "metrics": out / "metrics.json",
              "per_frame": out / "per_frame.csv"}
@@ -302,6 +311,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", required=True, type=Path, help="run directory written by `transcamp train`")
     parser.add_argument("--split", default="test", choices=("train", "test"), help="split to evaluate (default test)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval-SPLIT)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into an --out folder that holds other files than an eval's")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="cache root (default: the run's cache.dir, $TRANSCAMP_CACHE or ~/.cache/transcamp)")
@@ -327,7 +338,7 @@ def run(args: argparse.Namespace) -> int:
                           parse_thresholds(args.thresholds), graph_plot=not args.no_graph_plot,
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
                           skip=args.skip, refine=refine_request(args),
-                          correction=correction_request(args))
+                          correction=correction_request(args), force=args.force)
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

@@ -16,18 +16,24 @@ folded in) instead of ``features``. The input names, shapes and the run are reco
 fine-tuned its backbone (``backbone.freeze`` partial or none) exports only ``--with-backbone``,
 with its own fine-tuned weights.
 
-After writing, the export is checked against the PyTorch model on a random batch (and a second
-window size) and the largest difference is printed; ``--no-verify`` skips this.
+The export is written to a temporary file next to ``--out``, checked there against the PyTorch
+model on a random batch (and a second window size; ``--no-verify`` skips this, and the largest
+difference is printed), and only then renamed to ``--out``: a failed check, a full disk or an
+interrupt leaves ``--out`` as it was. ``--out`` must be named for its format (``.onnx`` for ONNX,
+another suffix such as ``.pt`` for TorchScript: readers tell the format by it), and an existing
+``--out`` is replaced only when it is an export (``--force``: any file but the run's own).
+A retrieval run has no network, and is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import io
 import json
 import math
-import os
 import warnings
+import zipfile
 from pathlib import Path
 from typing import List, Tuple
 
@@ -37,12 +43,13 @@ from torch import nn
 
 from transcamp.cliargs import parse_size
 from transcamp.errors import TransCampError
-from transcamp.exported import bank_path, network_path
-from transcamp.io import write_atomic_npy
+from transcamp.exported import network_path, write_network
+from transcamp.io import OutputKind, atomic_path, check_output
 from transcamp.model import build_backbone
+from transcamp.model.runtime import cache_folder, part_path
 from transcamp.poses import quat_to_matrix
 from transcamp.preprocess import ImageNormalizer
-from transcamp.runs import load_run
+from transcamp.runs import RUN_FILES, load_run, run_folder
 
 FORMATS = ("torchscript", "onnx")
 GRAPH_INPUTS = ["node_mask", "adj", "edge_mask", "rel_init", "order"]
@@ -166,9 +173,9 @@ def example_inputs(B: int, N: int, feature_dim: int, kc: int = 8, seed: int = 0,
 
 def build_exportable(run, with_backbone: bool = False) -> ExportedNetwork:
     """The :class:`ExportedNetwork` of a loaded run (``inference.Run``)."""
-    if not isinstance(run.model, nn.Module):
-        raise TransCampError(f"--run {run.run_dir}: variant {run.variant} has no network to export "
-                             "(retrieval is a nearest-neighbour lookup)")
+    if run.variant == "retrieval" or not isinstance(run.model, nn.Module):
+        raise TransCampError(f"--run {run.run_dir}: variant {run.variant} has no network to export (it copies the "
+                             "pose of the most similar training image); export a transcamp or posenet run")
     model = run.model.cpu().eval()
     tuned = getattr(model, "backbone", None)
     if tuned is not None and not with_backbone:
@@ -224,8 +231,9 @@ def _blocker(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
-def export_torchscript(net: ExportedNetwork, inputs: List[torch.Tensor], path: Path, meta: dict) -> str:
-    """Script the wrapper (dynamic shapes); fall back to tracing and say why. Returns the method."""
+def export_torchscript(net: ExportedNetwork, inputs: List[torch.Tensor], meta: dict) -> bytes:
+    """Script the wrapper (dynamic shapes); fall back to tracing and say why (``meta["torchscript"]``:
+    the method). Returns the file's bytes."""
     method = "script"
     warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
     target = _exported_module(net)
@@ -241,9 +249,9 @@ def export_torchscript(net: ExportedNetwork, inputs: List[torch.Tensor], path: P
             module = torch.jit.trace(target, args, check_trace=False)
         method = "trace"
     meta["torchscript"] = method
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.jit.save(module, str(path), _extra_files={"transcamp.json": json.dumps(meta)})
-    return method
+    buffer = io.BytesIO()
+    torch.jit.save(module, buffer, _extra_files={"transcamp.json": json.dumps(meta)})
+    return buffer.getvalue()
 
 
 class _ExportableMHA(nn.Module):
@@ -292,8 +300,8 @@ def onnx_ready(net: ExportedNetwork) -> tuple[ExportedNetwork, int]:
     return net.eval(), swapped
 
 
-def export_onnx(net: ExportedNetwork, inputs: List[torch.Tensor], path: Path, meta: dict, opset: int = 17) -> None:
-    """ONNX with dynamic ``B`` and ``N`` (TorchScript-based exporter; no onnxscript needed)."""
+def export_onnx(net: ExportedNetwork, inputs: List[torch.Tensor], meta: dict, opset: int = 17) -> bytes:
+    """ONNX with dynamic ``B`` and ``N`` (TorchScript-based exporter; no onnxscript needed): the file's bytes."""
     names = meta["inputs"]
     args = tuple(feed(inputs, net))
     net, swapped = onnx_ready(net)
@@ -307,24 +315,24 @@ def export_onnx(net: ExportedNetwork, inputs: List[torch.Tensor], path: Path, me
             axes[name][2] = "N"
     for name in OUTPUTS:
         axes[name] = {0: "B", 1: "N"} | ({2: "N"} if name == "attention" else {})
-    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            torch.onnx.export(wrapped, args, str(path), input_names=names, output_names=OUTPUTS,
+            torch.onnx.export(wrapped, args, buffer, input_names=names, output_names=OUTPUTS,
                               dynamic_axes=axes, opset_version=opset, dynamo=False, do_constant_folding=True)
     except Exception as exc:  # noqa: BLE001 - report the construct, as a user-facing error
         raise TransCampError(f"--format onnx: the model cannot be exported to ONNX: {_blocker(exc)}") from exc
     import onnx
 
-    proto = onnx.load(str(path))
+    proto = onnx.load_model_from_string(buffer.getvalue())
     fixed = fix_bool_eyelike(proto)
     if fixed:
         meta["onnx_rewrites"] = (f"{fixed} bool EyeLike node(s) (torch.eye(..., dtype=torch.bool)) computed in "
                                  "float + Cast")
     entry = proto.metadata_props.add()
     entry.key, entry.value = "transcamp", json.dumps(meta)
-    onnx.save(proto, str(path))
+    return proto.SerializeToString()
 
 
 def fix_bool_eyelike(proto) -> int:
@@ -403,10 +411,41 @@ def _exported_module(net: ExportedNetwork) -> nn.Module:
     return _AnchorsWithoutCorr(net) if net.uses_anchors else _WithoutCorr(net)
 
 
-def load_exported(path: str | Path):
-    """A callable ``f(*inputs) -> (q, t, attention)`` as numpy, for a TorchScript or ONNX file."""
+def is_export(path: Path) -> bool:
+    """Whether ``path`` is a file ``transcamp export`` wrote (TorchScript or ONNX with its ``transcamp`` record)."""
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            return any(n.endswith("extra/transcamp.json") for n in archive.namelist())
+    import onnx
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - whatever a file of another kind makes protobuf raise
+        return False
+    return any(entry.key == "transcamp" for entry in proto.metadata_props)
+
+
+EXPORT_FILE = OutputKind("a transcamp export", accepts=is_export)
+
+
+def check_export_out(out: str | Path, fmt: str, run_dir: str | Path, force: bool = False) -> Path:
+    """``--out`` of an export, before any work: named for its format, never one of the run's files, and
+    (without ``force``) a new file or an export (:func:`transcamp.io.check_output`)."""
+    if fmt not in FORMATS:
+        raise TransCampError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
+    folder = run_folder(run_dir, "--run")
+    out = check_output(out, "--out", EXPORT_FILE, [Path(run_dir), *(folder / n for n in RUN_FILES)], force)
+    if (out.suffix == ".onnx") != (fmt == "onnx"):
+        want = "a name ending .onnx" if fmt == "onnx" else "a name not ending .onnx, e.g. model.pt"
+        raise TransCampError(f"--out {out}: --format {fmt} needs {want} (readers tell the format by the suffix)")
+    return out
+
+
+def load_exported(path: str | Path, fmt: str | None = None):
+    """A callable ``f(*inputs) -> (q, t, attention)`` as numpy, for a TorchScript or ONNX file
+    (``fmt``; default: ONNX for a ``.onnx`` file)."""
     path = Path(path)
-    if path.suffix == ".onnx":
+    if (fmt or ("onnx" if path.suffix == ".onnx" else "torchscript")) == "onnx":
         import onnxruntime as ort
 
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -435,7 +474,7 @@ def reference_outputs(net: ExportedNetwork, inputs: List[torch.Tensor]) -> tuple
 def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int, int]],
            image_size: Tuple[int, int] | None = None) -> float:
     """Largest |exported - PyTorch| over ``q`` and ``t`` on random batches of the given ``(B, N)``."""
-    fn = load_exported(path)
+    fn = load_exported(path, meta["format"])
     worst = 0.0
     for k, (B, N) in enumerate(shapes):
         bank_pose = getattr(net.model, "anchor_pose", None) if net.uses_anchors else None
@@ -453,29 +492,30 @@ def verify(net: ExportedNetwork, path: Path, meta: dict, shapes: List[Tuple[int,
 
 
 def export_run(run_dir: str | Path, fmt: str, out: str | Path, with_backbone: bool = False, check: bool = True,
-               image_size: Tuple[int, int] = (341, 256), opset: int = 17) -> dict:
-    """Export a run; returns the metadata (plus ``max_abs_diff`` when checked)."""
+               image_size: Tuple[int, int] = (341, 256), opset: int = 17, force: bool = False) -> dict:
+    """Export a run; returns the metadata (plus ``max_abs_diff`` when checked). ``force``: replace an
+    ``out`` that is not an export (:func:`check_export_out`)."""
 
-    if fmt not in FORMATS:
-        raise TransCampError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
+    out = check_export_out(out, fmt, run_dir, force)
     return export_loaded(load_run(run_dir, "cpu"), fmt, out, with_backbone, check, image_size, opset)
 
 
 def cache_network(run, path: Path | None = None) -> Path:
     """Write the ONNX export of a loaded run (on the CPU) where ``exported.network_path`` looks for
-    it, checked against PyTorch, with the anchor bank of a network that matches its anchors;
-    written to a temporary name first, so a reader never sees half a file. ``path``: that place as
-    computed before the run was loaded; where the run's files changed since (a run still
-    training), nothing is cached, so that no export is kept under another checkpoint's key."""
+    it, checked against PyTorch, with the anchor bank of a network that matches its anchors and
+    the sidecar of their digests (``exported.write_network``), in the private cache folder. It is
+    exported to a temporary name first (``model.runtime.part_path``: a killed export's file is
+    removed by a later one). ``path``: that place as computed before the run was loaded; where
+    the run's files changed since (a run still training), nothing is cached, so that no export is
+    kept under another checkpoint's key."""
     path = network_path(run.run_dir) if path is None else Path(path)
-    part = path.with_name(f"{path.stem}.{os.getpid()}.part.onnx")
+    part = part_path(cache_folder(path.parent) / path.name)
     try:
         export_loaded(run, "onnx", part)
         if network_path(run.run_dir) != path:
             raise TransCampError(f"{run.run_dir}: the run's files changed while it was exported; not cached")
-        if model_uses_anchors(run.model):  # the bank the anchors are retrieved from, before the export itself
-            write_atomic_npy(bank_path(path), run.model.anchor_feat.detach().cpu().numpy().astype(np.float32))
-        os.replace(part, path)
+        bank = run.model.anchor_feat.detach().cpu().numpy() if model_uses_anchors(run.model) else None
+        write_network(path, part.read_bytes(), bank)
     finally:
         part.unlink(missing_ok=True)
     return path
@@ -483,7 +523,8 @@ def cache_network(run, path: Path | None = None) -> Path:
 
 def export_loaded(run, fmt: str, out: str | Path, with_backbone: bool = False, check: bool = True,
                   image_size: Tuple[int, int] = (341, 256), opset: int = 17) -> dict:
-    """:func:`export_run` of a run already loaded (``runs.load_run``) on the CPU."""
+    """:func:`export_run` of a run already loaded (``runs.load_run``) on the CPU, to an unchecked ``out``
+    (written and verified under a temporary name, then renamed: ``transcamp.io.atomic_path``)."""
     net = build_exportable(run, with_backbone)
     meta = _metadata(run, net, fmt, with_backbone)
     size = image_size if with_backbone else None
@@ -491,18 +532,16 @@ def export_loaded(run, fmt: str, out: str | Path, with_backbone: bool = False, c
     bank_pose = run.model.anchor_pose.detach().cpu() if getattr(run.model, "anchored", False) else None
     inputs = example_inputs(2, N, run.feature_dim, _corr_size(run), seed=0, image_size=size, bank_pose=bank_pose,
                             **_anchor_shape(run))
-    out = Path(out)
-    if fmt == "torchscript":
-        export_torchscript(net, inputs, out, meta)
-    else:
-        export_onnx(net, inputs, out, meta, opset)
-    if check:
-        shapes = [(2, N), (1, N + 3)] if not with_backbone else [(1, N)]
-        meta["max_abs_diff"] = verify(net, out, meta, shapes, size)
-        meta["check_shapes"] = shapes
-        if meta["max_abs_diff"] > ATOL:
-            raise TransCampError(f"{out}: exported model differs from PyTorch by {meta['max_abs_diff']:.2e} "
-                                 f"(> {ATOL:g})")
+    data = export_torchscript(net, inputs, meta) if fmt == "torchscript" else export_onnx(net, inputs, meta, opset)
+    with atomic_path(out) as part:
+        part.write_bytes(data)
+        if check:
+            shapes = [(2, N), (1, N + 3)] if not with_backbone else [(1, N)]
+            meta["max_abs_diff"] = verify(net, part, meta, shapes, size)
+            meta["check_shapes"] = shapes
+            if meta["max_abs_diff"] > ATOL:
+                raise TransCampError(f"{out}: exported model differs from PyTorch by {meta['max_abs_diff']:.2e} "
+                                     f"(> {ATOL:g}); nothing written")
     return meta
 
 
@@ -515,11 +554,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", default="341x256", help="WxH of the check images with --with-backbone")
     parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     parser.add_argument("--no-verify", action="store_true", help="skip the comparison with the PyTorch model")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out that is not an export (never one of the run's files)")
 
 
 def run(args: argparse.Namespace) -> int:
     meta = export_run(args.run, args.format, args.out, args.with_backbone, not args.no_verify,
-                      parse_size(args.image_size, "--image-size"), args.opset)
+                      parse_size(args.image_size, "--image-size"), args.opset, args.force)
     how = f" ({meta['torchscript']})" if "torchscript" in meta else ""
     print(f"transcamp export: {meta['variant']} -> {args.out} [{args.format}{how}]; "
           f"inputs {', '.join(meta['inputs'])}; outputs {', '.join(OUTPUTS)}")

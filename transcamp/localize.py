@@ -22,9 +22,10 @@ with a ``#`` header naming the run, the input and the mode. A frame whose window
 verified match still gets a pose (the network regresses it from its image alone) and is flagged
 by a line ``# no-edges: NAME`` after the header, one per such frame (``grep '^# no-edges:'``).
 
-``--refine`` (needs ``--intrinsics``; docs/refine.md) refines the poses against a map of the run's
-training views: the poses file holds the refined poses, ``OUT_raw.txt`` (same folder and suffix)
-the network's, and ``OUT_refine.csv`` the per-frame refine report.
+``--refine`` (docs/refine.md) refines the poses against a map of the run's training views, with
+the camera of ``--intrinsics`` or, without it, the training views' own camera for images of their
+size: the poses file holds the refined poses, ``OUT_raw.txt`` (same folder and suffix) the
+network's, and ``OUT_refine.csv`` the per-frame refine report.
 """
 
 from __future__ import annotations
@@ -49,16 +50,18 @@ from transcamp.graph.cache import prefetch_features, window_pairs
 from transcamp.graph.features import FeatureSettings, FeatureThread
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
-from transcamp.io import check_output_file
-from transcamp.posefile import write_poses
+from transcamp.io import OutputKind, check_output, files_of
+from transcamp.posefile import POSES_FILE, write_poses
 from transcamp.predict import inference_windows, predict_frames
 from transcamp.refine import format_report
+from transcamp.refine.pipeline import REPORT_COLUMNS
 from transcamp.refine.runs import check_refine, refine_run_predictions
-from transcamp.runs import load_run, run_folder
+from transcamp.runs import RUN_FILES, load_run, run_folder
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
 NO_EDGES_PREFIX = "no-edges:"
+REFINE_REPORT = OutputKind("a refine report", marker=",".join(REPORT_COLUMNS))
 
 
 @dataclass
@@ -87,6 +90,8 @@ def list_images(folder: Path, every: int = 1, pattern: str = "*") -> list[Path]:
     """Image files under ``folder`` matching ``pattern`` (recursive), sorted by relative path, every ``every``-th."""
     if not folder.is_dir():
         raise TransCampError(f"--images {folder}: not a folder or video file")
+    if Path(pattern).is_absolute() or ".." in Path(pattern).parts:
+        raise TransCampError(f"--glob {pattern!r}: a pattern inside --images {folder} (no absolute path, no '..')")
     paths = sorted((p for p in folder.rglob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
                    key=lambda p: p.relative_to(folder).as_posix())
     paths = paths[::every]
@@ -177,7 +182,8 @@ def decode_video(path: Path, out_dir: Path, every: int = 1, backend: str = "auto
 
 
 def read_intrinsics(path: Path | None) -> np.ndarray | None:
-    """``--intrinsics``: a 3x3 matrix in a text file (of the images as stored)."""
+    """``--intrinsics``: a 3x3 camera matrix in a text file (of the images as stored): positive
+    focal lengths, last row ``0 0 1``, as the dataset readers require."""
     if path is None:
         return None
     try:
@@ -185,15 +191,46 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
     except (OSError, ValueError) as exc:
         raise TransCampError(f"--intrinsics {path}: cannot read a 3x3 matrix ({exc})") from exc
     if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise TransCampError(f"--intrinsics {path}: expected a 3x3 matrix, got shape {K.shape}")
+        raise TransCampError(f"--intrinsics {path}: expected a 3x3 matrix of finite numbers, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise TransCampError(f"--intrinsics {path}: the focal lengths fx = {K[0, 0]:g}, fy = {K[1, 1]:g} must be "
+                             "positive (pixels)")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+        raise TransCampError(f"--intrinsics {path}: expected a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                             f"got rows 2-3 {K[1].tolist()} {K[2].tolist()}")
     return K
+
+
+def check_intrinsics_sizes(K: np.ndarray | None, paths: Sequence[Path], option: Path | str | None) -> None:
+    """One ``--intrinsics`` is one camera: refuse images of several sizes, or a principal point
+    outside the images (a K given for another image size), before any work on them."""
+    if K is None:
+        return
+    from PIL import Image, UnidentifiedImageError
+
+    sizes: dict[tuple[int, int], list[Path]] = {}
+    for p in paths:
+        try:
+            with Image.open(p) as im:
+                sizes.setdefault(im.size, []).append(p)
+        except (OSError, UnidentifiedImageError) as exc:
+            raise TransCampError(f"image {p} is unreadable ({exc})") from exc
+    if len(sizes) > 1:
+        listed = "; ".join(f"{w}x{h}: {len(ps)}, e.g. {ps[0].name}" for (w, h), ps in sorted(sizes.items()))
+        raise TransCampError(f"--intrinsics {option}: one camera matrix for images of {len(sizes)} sizes ({listed}); "
+                             "localize the images of one camera at a time")
+    (w, h), = sizes
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise TransCampError(f"--intrinsics {option}: the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} "
+                             "images: is K for another image size?")
 
 
 def network_run(checkpoint: str | Path, device: str, refine, correction: dict | None):
     """``(run, device)``: the run predicting from its cached ONNX export, without torch
     (``exported.load_exported_run``), where it can; else the run loaded in PyTorch on the
     resolved device, exported for later where it could use an export (:func:`export_for_later`)."""
-    run_dir = run_folder(checkpoint)
+    run_dir = run_folder(checkpoint, "--checkpoint")
     run = load_exported_run(run_dir, device, bool(refine), correction)
     if run is not None:
         return run, "cpu"
@@ -234,10 +271,36 @@ def frame_name(path: Path, root: Path) -> str:
     return path.relative_to(root).as_posix()
 
 
-def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None) -> list:
+def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None,
+                 distortion: np.ndarray | None = None) -> list:
     """Frames of the query images (identity placeholder poses), in the given order."""
     return [Frame(name=frame_name(p, root), image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
-                  sequence="query" if sequential else "", index=i, split="test", K=K) for i, p in enumerate(paths)]
+                  sequence="query" if sequential else "", index=i, split="test", K=K, distortion=distortion)
+            for i, p in enumerate(paths)]
+
+
+def training_camera(train: Sequence, paths: Sequence[Path]) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(K, distortion)`` of the run's training views, for ``--refine`` without ``--intrinsics``:
+    the one camera they share, for query images of their size; else one line saying to give
+    ``--intrinsics``."""
+    from PIL import Image
+
+    cams = [f for f in train if f.K is not None]
+    if not cams:
+        raise TransCampError("--refine needs --intrinsics: the run's training views have no camera matrix")
+    K, dist = cams[0].K, cams[0].distortion
+    same = all(np.allclose(f.K, K) and (f.distortion is None) == (dist is None)
+               and (dist is None or np.allclose(f.distortion, dist)) for f in cams)
+    if len(cams) < len(train) or not same:
+        raise TransCampError("--refine needs --intrinsics: the run's training views have more than one camera")
+    with Image.open(cams[0].image) as im:
+        size = im.size
+    for p in paths:
+        with Image.open(p) as im:
+            if im.size != size:
+                raise TransCampError(f"--refine needs --intrinsics for image {p}: it is {im.size[0]}x{im.size[1]}, "
+                                     f"the training camera's images {size[0]}x{size[1]}")
+    return np.asarray(K, np.float64), dist
 
 
 def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
@@ -246,7 +309,7 @@ def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
     the run loads (:func:`network_run`; in PyTorch, 3-4 s of start-up); None where the run matches
     no pairs or the input is not a readable folder of images (:func:`localize` then reports what
     is wrong)."""
-    cfg = read_run_config(run_folder(checkpoint))
+    cfg = read_run_config(run_folder(checkpoint, "--checkpoint"))
     try:
         graph, model = cfg["graph"], cfg["model"]
         if not (needs_graph(model["variant"]) or model.get("anchor_geometry")):
@@ -259,19 +322,39 @@ def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
     return FeatureThread(settings, [(frame_name(p, root), p.resolve()) for p in paths]) if paths else None
 
 
+def refine_outputs(out: Path) -> tuple[Path, Path]:
+    """The files ``--refine`` writes beside ``out``: the network's poses and the per-frame report."""
+    return out.with_name(f"{out.stem}_raw{out.suffix}"), out.with_name(f"{out.stem}_refine.csv")
+
+
+def check_outputs(out: str | Path, checkpoint: str | Path, images: str | Path, intrinsics: str | Path | None,
+                  refine, force: bool = False) -> Path:
+    """``--out`` (and with ``--refine`` the files beside it), before any work (``io.check_output``):
+    never the run's files, the video or an image of the folder or the intrinsics; an existing
+    one replaced only when it is a poses file (a refine report), or with ``force``."""
+    out = Path(out)
+    folder = run_folder(checkpoint, "--checkpoint")
+    inputs = [Path(checkpoint), *(folder / n for n in RUN_FILES), intrinsics]
+    for path, kind in [(out, POSES_FILE), *(zip(refine_outputs(out), (POSES_FILE, REFINE_REPORT)) if refine else ())]:
+        check_output(path, "--out", kind, files_of(images, *inputs), force)
+    return out
+
+
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
              pattern: str = "*", progress: bool = True, refine: bool | dict = False,
-             early: FeatureThread | None = None, correction: dict | None = None) -> LocalizeResult:
-    """Predict the poses of a folder of images or a video and write the poses file ``out``.
+             early: FeatureThread | None = None, correction: dict | None = None,
+             force: bool = False) -> LocalizeResult:
+    """Predict the poses of a folder of images or a video and write the poses file ``out``
+    (checked first: :func:`check_outputs`; ``force`` replaces a file of another kind).
 
     ``refine``: refine them against the map of the run's training views (a dict: ``refine``
     settings overriding the run's); needs ``intrinsics``. ``early``: features of the images begun
     before (:func:`early_features`), taken where its settings are the run's. ``correction``:
     ``{"scale": S, "threshold": T}`` for an anchored run (``Run.set_correction``; None keeps the run's).
     """
-    check_output_file(out, "--out")
+    out = check_outputs(out, checkpoint, images, intrinsics, refine, force)
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
     images = Path(images)
@@ -295,8 +378,6 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     overrides = refine if isinstance(refine, dict) else None
     train = None
     if refine:
-        if K is None:
-            raise TransCampError("--refine needs --intrinsics (the 3x3 camera matrix of the images as stored)")
         train = run.training_frames()
         check_refine([], train, overrides, run)
     report = None
@@ -306,7 +387,14 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             paths, root = decode_video(images, work / "frames", every, decoder), work / "frames"
         else:
             paths, root = list_images(images, every, pattern), images
-        frames = query_frames(paths, root, sequential, K)
+        check_intrinsics_sizes(K, paths, intrinsics)
+        distortion = None
+        if refine and K is None:
+            K, distortion = training_camera(train, paths)
+            print(f"transcamp localize: --refine with the training views' camera (fx {K[0, 0]:g}, fy {K[1, 1]:g}, "
+                  f"cx {K[0, 2]:g}, cy {K[1, 2]:g}{', with its distortion' if distortion is not None else ''}); "
+                  "give --intrinsics for images of another camera", file=sys.stderr)
+        frames = query_frames(paths, root, sequential, K, distortion)
         cache_root = Path(cache_dir) if cache_dir is not None else work / "cache"
         persist = cache_dir is not None  # a temporary cache: its matches are only held in memory
         settings = graph_settings(run.config["graph"])
@@ -352,10 +440,9 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
               f"variant {run.variant}: no view graph (every image regressed alone)"]
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
     if report is not None:
-        out = Path(out)
-        raw = write_poses(out.with_name(f"{out.stem}_raw{out.suffix}"), names, q_raw, t_raw,
-                          comment="\n".join(header + ["poses before --refine"]))
-        csv_path = report.write_csv(out.with_name(f"{out.stem}_refine.csv"))
+        raw_path, csv_path = refine_outputs(out)
+        raw = write_poses(raw_path, names, q_raw, t_raw, comment="\n".join(header + ["poses before --refine"]))
+        report.write_csv(csv_path)
         header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
     out = write_poses(out, names, q, t, comment="\n".join(header))
@@ -378,6 +465,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="run directory of `transcamp train` (or its checkpoint.pt)")
     parser.add_argument("--images", required=True, type=Path, help="folder of images or a video file")
     parser.add_argument("--out", required=True, type=Path, help="poses file to write")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out that is not a poses file (never an input)")
     order = parser.add_mutually_exclusive_group()
     order.add_argument("--sequential", dest="sequential", action="store_true", default=None,
                        help="images are a sequence: consecutive windows (default for a video)")
@@ -392,8 +481,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", type=Path, default=None,
                         help="3x3 camera matrix of the images as stored (text); enables essential-matrix checks")
     parser.add_argument("--decoder", default="auto", choices=("auto", "pyav", "opencv"), help="video decoder")
-    add_refine_arguments(parser, "refine the poses geometrically against a map of the run's training views (needs "
-                                 "--intrinsics; writes OUT_raw.txt and OUT_refine.csv too)")
+    add_refine_arguments(parser, "refine the poses geometrically against a map of the run's training views (with "
+                                 "--intrinsics, else the training views' camera for images of their size; writes "
+                                 "OUT_raw.txt and OUT_refine.csv too)")
     add_correction_arguments(parser)
     parser.add_argument("--cache", type=Path, default=None, help="keep features/matches here (default: temporary)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
@@ -401,11 +491,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    refine = refine_request(args)
+    read_intrinsics(args.intrinsics)  # (checked before the early features' thread starts)
+    check_outputs(args.out, args.checkpoint, args.images, args.intrinsics, refine, args.force)
     early = early_features(args.checkpoint, args.images, args.every, args.glob)
-    result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip, args.every,
-                      args.device, args.cache, args.intrinsics, args.decoder, args.glob, progress=not args.quiet,
-                      refine=refine_request(args), early=early,
-                      correction=correction_request(args))
+    try:
+        result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip,
+                          args.every, args.device, args.cache, args.intrinsics, args.decoder, args.glob,
+                          progress=not args.quiet, refine=refine, early=early, correction=correction_request(args),
+                          force=args.force)
+    finally:
+        if early is not None:
+            early.collect()  # (a thread still inside OpenCV when the interpreter exits aborts the process)
     if result.refine is not None:
         print(f"transcamp localize: {format_report(result.refine.summary())}")
     flagged = int(result.no_edge.sum())

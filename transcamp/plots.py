@@ -6,21 +6,24 @@ Figures are built with ``matplotlib.figure.Figure`` and the Agg canvas directly,
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from transcamp.io import write_atomic_bytes
 from transcamp.metrics import error_cdf
 
 
 def _save(fig: Figure, path) -> Path:
+    """Render ``fig`` in memory and write it atomically (``io.write_atomic_bytes``), in the format of its suffix."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=120)
-    return path
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=120, format=path.suffix.lstrip(".") or "png")
+    return write_atomic_bytes(path, buffer.getvalue())
 
 
 def plot_cdf(path, errors_by_label: dict, units: str = "m", num_missing: dict | None = None,

@@ -45,7 +45,7 @@ def render_rooms(out: Path, rooms: int, first_seed: int, sequences: int, frames:
         if have is None or any(have.get(k) != v for k, v in dict(params, seed=seed).items()):
             if progress:
                 print(f"pretrain: rendering room {i + 1}/{rooms} (seed {seed})", flush=True)
-            synthesize(root, seed=seed, depth=False, progress=progress, **params)
+            synthesize(root, seed=seed, depth=False, progress=progress, force=True, **params)
         roots.append(root)
     return roots
 

@@ -21,11 +21,12 @@ from transcamp.anchors import query_anchors
 from transcamp.config import RunSettings, cache_root, check_correction, data_sections
 from transcamp.data import embed, image_source
 from transcamp.datasets import load_section
-from transcamp.errors import TransCampError
+from transcamp.errors import TransCampError, one_line
 from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
 from transcamp.lazy_torch import torch
+from transcamp.model.weights import read_torch_file
 from transcamp.predict import inference_windows, predict_frames
 from transcamp.preprocess import PoseNormalizer
 
@@ -42,24 +43,10 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 
 
 def read_weights_file(path: str | Path, option: str = "checkpoint") -> dict:
-    """A dict saved with ``torch.save``, read without running any code in it (``weights_only``).
-
-    ``option`` names the command-line argument the path came from, for the messages.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise TransCampError(f"{option} {path}: the checkpoint does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        text = str(exc)
-        if "Unsupported global" in text or "GLOBAL " in text:
-            raise TransCampError(
-                f"{option} {path}: the checkpoint holds objects other than tensors and plain data, so it is "
-                "not loaded (loading it could run code). Checkpoints of transcamp before checkpoint format "
-                f"{CHECKPOINT_FORMAT} are like this: retrain the run, or re-save it from a trusted copy.") from None
-        raise TransCampError(f"{option} {path}: cannot read the checkpoint (not a file written by torch.save, "
-                             f"or damaged: {type(exc).__name__})") from None
+    """A dict saved with ``torch.save``, read safely (``model.weights.read_torch_file``);
+    ``option`` names the command-line argument the path came from, for the messages."""
+    ckpt = read_torch_file(path, option, "checkpoint", f"checkpoints of transcamp before checkpoint format "
+                           f"{CHECKPOINT_FORMAT} are like this: retrain the run, or re-save it from a trusted copy")
     if not isinstance(ckpt, dict):
         raise TransCampError(f"{option} {path}: not a transcamp checkpoint (a {type(ckpt).__name__}, not a dict)")
     return ckpt
@@ -94,16 +81,24 @@ def write_run_files(run_dir: Path, cfg: dict, normalizer: PoseNormalizer) -> Non
     write_atomic_text(run_dir / "normalizer.json", json.dumps(normalizer.to_dict(), indent=2) + "\n")
 
 
-def run_folder(path: str | Path) -> Path:
+def run_folder(path: str | Path, option: str = "--run") -> Path:
     """The run directory ``path`` names: the folder itself, or the folder of the ``checkpoint.pt``
-    it names (unchecked: :func:`find_run_dir` checks)."""
+    it names (its other files unchecked: :func:`find_run_dir` checks). Any other file is refused:
+    a run is read from its folder's ``checkpoint.pt``, so naming ``RUN/other.pt`` would silently
+    load another checkpoint than the one named."""
     path = Path(path)
-    return path.parent if path.is_file() else path
+    if path.is_file() or (path.suffix == ".pt" and not path.is_dir()):
+        if path.name != "checkpoint.pt":
+            raise TransCampError(f"{option} {path}: a run is read from its folder's checkpoint.pt; name the run "
+                                 f"folder or its checkpoint.pt (to use {path.name}, copy the run folder and put it "
+                                 "there as checkpoint.pt)")
+        return path.parent
+    return path
 
 
 def find_run_dir(path: str | Path, option: str = "--run") -> Path:
     """A run directory, or the folder of a ``checkpoint.pt`` inside one, with all its files."""
-    path = run_folder(path)
+    path = run_folder(path, option)
     if not path.is_dir():
         raise TransCampError(f"{option} {path}: no such run directory or checkpoint file")
     for name in RUN_FILES:
@@ -222,7 +217,8 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", option: st
         config = yaml.safe_load((run_dir / "config.yaml").read_text())
         normalizer = PoseNormalizer.from_dict(json.loads((run_dir / "normalizer.json").read_text()))
     except (OSError, ValueError, yaml.YAMLError, TransCampError) as exc:
-        raise TransCampError(f"{option} {run_dir}: cannot read the run: {type(exc).__name__}: {exc}") from exc
+        raise TransCampError(f"{option} {run_dir}: cannot read the run: {type(exc).__name__}: "
+                             f"{one_line(exc)}") from None
     if not isinstance(config, dict) or not isinstance(config.get("graph"), dict):
         raise TransCampError(f"{option} {run_dir}: config.yaml is not a transcamp run config")
     ckpt = load_checkpoint(run_dir / "checkpoint.pt", option)

@@ -9,10 +9,15 @@ planes and boxes with mip-mapped bilinear texture lookup (``cv2.remap``) and Lam
 
 World frame: z up, the room spans ``[0, 4] x [0, 3] x [0, 2.5]`` metres. Poses are
 camera-to-world with OpenCV camera axes (x right, y down, z forward). See ``docs/synthetic.md``.
+
+``--out`` must be new, empty, or hold the same render (its ``synth.json``, or the marker of a
+render of it that was cut short); ``--force`` renders into any folder, first removing what an
+earlier render wrote there, so that the folder holds only the scene ``synth.json`` describes.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import multiprocessing as mp
@@ -27,6 +32,7 @@ from tqdm import tqdm
 
 from transcamp.errors import TransCampError
 from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
+from transcamp.io import OutputKind, check_output, write_atomic_bytes, write_atomic_json, write_atomic_text
 from transcamp.synth_textures import PIXELS_PER_METRE, make_texture
 
 ROOM = (4.0, 3.0, 2.5)
@@ -444,12 +450,67 @@ def _check_args(num_sequences, frames_per_sequence, test_sequences, size) -> tup
     return width, height
 
 
+SCENE_FILES = ("TrainSplit.txt", "TestSplit.txt", "intrinsics.txt", "synth.json", "README.txt")
+FRAME_SUFFIXES = (".color.png", ".depth.png", ".pose.txt")
+PARTIAL = ".synth-partial.json"  # the parameters of a render under way (removed once synth.json is written)
+RENDER_KEYS = ("seed", "num_sequences", "frames_per_sequence", "test_sequences", "width", "height", "depth", "noise")
+
+
+def _render_key(meta: dict) -> tuple:
+    """What makes two renders the same files: the :data:`RENDER_KEYS` of a ``synth.json``."""
+    return tuple(bool(meta.get(k, k == "noise")) if k in ("depth", "noise") else meta.get(k) for k in RENDER_KEYS)
+
+
+def render_folder(params: dict) -> OutputKind:
+    """``--out`` of a render of ``params``: a folder that holds this render (complete or cut short)."""
+    want = _render_key(params)
+
+    def holds_it(folder: Path) -> bool:
+        for name in ("synth.json", PARTIAL):
+            try:
+                have = json.loads((folder / name).read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if isinstance(have, dict) and _render_key(have) == want:
+                return True
+        return False
+
+    return OutputKind(f"this render ({', '.join(f'{k}={params[k]}' for k in RENDER_KEYS)})", folder=True,
+                      accepts=holds_it)
+
+
+def _clear_render(out: Path) -> None:
+    """Remove what an earlier render wrote into ``out``: its frames would join the new sequences."""
+    for seq in out.glob("seq-*"):
+        if seq.is_dir():
+            for f in seq.glob("frame-*"):
+                if f.name.endswith(FRAME_SUFFIXES):
+                    f.unlink()
+            if not any(seq.iterdir()):
+                seq.rmdir()
+    for name in SCENE_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise TransCampError(f"cannot encode a {image.shape} {image.dtype} image as PNG")
+    return data.tobytes()
+
+
+def _matrix_text(matrix: np.ndarray, fmt: str, delimiter: str = " ") -> str:
+    buffer = io.StringIO()
+    np.savetxt(buffer, matrix, fmt=fmt, delimiter=delimiter)
+    return buffer.getvalue()
+
+
 def _write_frame(path_stem: Path, r: Render, pose: np.ndarray, depth: bool) -> None:
-    cv2.imwrite(str(path_stem) + ".color.png", cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR))
+    write_atomic_bytes(str(path_stem) + ".color.png", _png(cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR)))
     if depth:
         mm = np.clip(np.round(r.depth * 1000.0), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(path_stem) + ".depth.png", mm)
-    np.savetxt(str(path_stem) + ".pose.txt", pose, fmt="%.9f", delimiter="\t")
+        write_atomic_bytes(str(path_stem) + ".depth.png", _png(mm))
+    write_atomic_text(str(path_stem) + ".pose.txt", _matrix_text(pose, "%.9f", "\t"))
 
 
 RENDER_CHUNK = 25  # frames per rendering task
@@ -470,8 +531,10 @@ def _render_chunk(job: tuple[int, int, int]) -> int:
 
 def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequence: int = 100,
                test_sequences: int = 1, size: tuple[int, int] = (341, 256), depth: bool = True,
-               noise: bool = True, progress: bool = False, workers: int | None = None) -> Path:
+               noise: bool = True, progress: bool = False, workers: int | None = None, force: bool = False) -> Path:
     """Render the synthetic scene into ``out_dir`` in the 7Scenes layout and return ``out_dir``.
+
+    ``out_dir`` must be new, empty or hold this render (:func:`render_folder`), else ``force``.
 
     Frames render in ``workers`` forked processes (default: the usable cores, or
     ``$TRANSCAMP_WORKERS``); every frame's noise has its own seed, so the files are the same
@@ -484,10 +547,13 @@ def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequen
     width, height = _check_args(num_sequences, frames_per_sequence, test_sequences, size)
     num_sequences, frames_per_sequence = int(num_sequences), int(frames_per_sequence)
     test_sequences, seed = int(test_sequences), int(seed)
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise TransCampError(f"--out {out} exists and is not a directory")
+    params = {"seed": seed, "num_sequences": num_sequences, "frames_per_sequence": frames_per_sequence,
+              "test_sequences": test_sequences, "width": width, "height": height, "depth": bool(depth),
+              "noise": bool(noise)}
+    out = check_output(out_dir, "--out", render_folder(params), force=force)
     out.mkdir(parents=True, exist_ok=True)
+    _clear_render(out)
+    write_atomic_json(out / PARTIAL, params)
     start = time.perf_counter()
     scene = build_scene(seed)
     K = intrinsics(width, height)
@@ -514,23 +580,24 @@ def synthesize(out_dir, seed: int = 0, num_sequences: int = 4, frames_per_sequen
         bar.close()
     train = [f"sequence{s + 1}" for s in range(num_train)]
     test = [f"sequence{s + 1}" for s in range(num_train, num_sequences)]
-    (out / "TrainSplit.txt").write_text("".join(f"{n}\n" for n in train))
-    (out / "TestSplit.txt").write_text("".join(f"{n}\n" for n in test))
-    np.savetxt(out / "intrinsics.txt", K, fmt="%.6f")
+    write_atomic_text(out / "TrainSplit.txt", "".join(f"{n}\n" for n in train))
+    write_atomic_text(out / "TestSplit.txt", "".join(f"{n}\n" for n in test))
+    write_atomic_text(out / "intrinsics.txt", _matrix_text(K, "%.6f"))
     meta = {
         "generator": "transcamp.synth", "seed": seed, "num_sequences": num_sequences,
         "frames_per_sequence": frames_per_sequence, "test_sequences": test_sequences,
         "width": width, "height": height, "units": "m", "pose": "camera-to-world, OpenCV camera axes",
         "world": "z up; room [0,W]x[0,D]x[0,H]", "room_m": list(ROOM), "K": K.tolist(),
         "depth": "frame-XXXXXX.depth.png, uint16 millimetres along the optical axis" if depth else None,
-        "train": train, "test": test, "render_seconds": round(time.perf_counter() - start, 2),
+        "noise": bool(noise), "train": train, "test": test, "render_seconds": round(time.perf_counter() - start, 2),
     }
-    (out / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
-    (out / "README.txt").write_text(
-        "Synthetic TransCamP scene (transcamp synth): a procedurally textured room rendered along\n"
-        "hand-held trajectories, in the 7Scenes layout. Poses are 4x4 camera-to-world matrices in\n"
-        "metres (OpenCV camera axes: x right, y down, z forward); intrinsics.txt is the 3x3 K of the\n"
-        f"{width}x{height} images. Seed {seed}; see synth.json.\n")
+    write_atomic_text(out / "README.txt",
+                      "Synthetic TransCamP scene (transcamp synth): a procedurally textured room rendered along\n"
+                      "hand-held trajectories, in the 7Scenes layout. Poses are 4x4 camera-to-world matrices in\n"
+                      "metres (OpenCV camera axes: x right, y down, z forward); intrinsics.txt is the 3x3 K of the\n"
+                      f"{width}x{height} images. Seed {seed}; see synth.json.\n")
+    write_atomic_json(out / "synth.json", meta)
+    (out / PARTIAL).unlink()
     return out
 
 
@@ -550,6 +617,8 @@ def configure_parser(parser) -> None:
     parser.add_argument("--no-noise", action="store_true", help="do not add pixel noise")
     parser.add_argument("--workers", type=int, default=None,
                         help="rendering processes (default: the usable cores, or $TRANSCAMP_WORKERS)")
+    parser.add_argument("--force", action="store_true",
+                        help="render into an --out that holds other files (an earlier render's are removed first)")
 
 
 def run(args) -> int:
@@ -557,7 +626,7 @@ def run(args) -> int:
     out = synthesize(args.out, seed=args.seed, num_sequences=args.sequences, frames_per_sequence=args.frames,
                      test_sequences=args.test_sequences, size=(args.width, args.height),
                      depth=not args.no_depth, noise=not args.no_noise, progress=True,
-                     workers=args.workers)
+                     workers=args.workers, force=args.force)
     seconds = time.perf_counter() - start
     n = args.sequences * args.frames
     train = args.sequences - args.test_sequences

@@ -15,7 +15,6 @@ from transcamp.cliargs import refine_request
 from transcamp.config import load_config
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
-from transcamp.localize import localize
 from transcamp.posefile import read_poses
 from transcamp.refine import read_report
 from transcamp.training.loop import train
@@ -67,9 +66,6 @@ def test_eval_refine_set_overrides_the_runs_settings(run_dir, tmp_path):
 
 def test_localize_refine(run_dir, synth_scene, tmp_path, capsys):
     out = tmp_path / "loc.txt"
-    with pytest.raises(TransCampError, match="--intrinsics"):
-        localize(run_dir, synth_scene, out, sequential=True, pattern="seq-03/*.color.png", device="cpu",
-                 progress=False, refine=True)
     assert cli.main(["localize", "--checkpoint", str(run_dir), "--images", str(synth_scene), "--out", str(out),
                      "--sequential", "--glob", "seq-03/*.color.png", "--intrinsics",
                      str(synth_scene / "intrinsics.txt"), "--device", "cpu", "--quiet", "--refine"]) == 0

@@ -203,13 +203,21 @@ def test_bad_fine_tuning_settings(override, words):
 
 def test_cpu_mixed_precision_trains_and_float16_is_refused(synth_scene, tmp_path):
     cache = synth_scene.parent / "finetune-cache"
-    res = train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", steps=2)),
-                  tmp_path / "amp", progress=False)
+    res = train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", "train.amp_cpu=true",
+                                                    steps=2)), tmp_path / "amp", progress=False)
     assert res.step == 2 and all(torch.isfinite(p).all() for p in res.model.parameters())
     with pytest.raises(TransCampError, match="bfloat16"):
-        train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true",
+        train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", "train.amp_cpu=true",
                                                       "train.amp_dtype=float16", steps=1)),
                 tmp_path / "fp16", progress=False)
+
+
+def test_amp_on_the_cpu_needs_amp_cpu(synth_scene, tmp_path, capsys):
+    """``train.amp`` alone autocasts on CUDA only: on the CPU, bf16 autocast was measured up to 10x slower."""
+    cache = synth_scene.parent / "finetune-cache"
+    res = train(load_config("synth", tiny_overrides(synth_scene, cache, "train.amp=true", steps=1)),
+                tmp_path / "amp", progress=True)
+    assert res.step == 1 and "train.amp applies on CUDA only" in capsys.readouterr().err
 
 
 def test_tensorboard_events_are_written(synth_scene, tmp_path):

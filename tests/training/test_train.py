@@ -276,3 +276,82 @@ def test_adam_is_fused_where_torch_has_it_and_steps_as_the_per_tensor_loop(name)
     for p, q in zip(net.parameters(), ref.parameters()):
         torch.testing.assert_close(p, q, atol=1e-5, rtol=1e-4)
     assert not torch.allclose(net[0].weight, start[0].weight, atol=1e-3)   # (it did move)
+
+
+# --------------------------------------------------------------------------- run folders
+
+
+def test_out_holding_another_run_or_other_files_needs_force(scene, tmp_path):
+    root, cache = scene
+    cfg = load_config("synth", tiny_overrides(root, cache, "train.steps=1"))
+    run_dir = tmp_path / "other"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text("another: run\n")
+    (run_dir / "metrics.jsonl").write_text('{"step": 7, "loss": 1.0}\n')
+    with pytest.raises(TransCampError, match="holds another run .*--force"):
+        train(cfg, run_dir, progress=False)
+    assert (run_dir / "config.yaml").read_text() == "another: run\n" and (run_dir / "metrics.jsonl").stat().st_size
+    train(cfg, run_dir, progress=False, force=True)
+    assert yaml.safe_load((run_dir / "config.yaml").read_text()) == cfg
+    assert {json.loads(r)["step"] for r in (run_dir / "metrics.jsonl").read_text().splitlines()} == {1}
+    (run_dir / "checkpoint.pt").unlink()  # as if cut short before its first checkpoint: the same run starts again
+    train(cfg, run_dir, progress=False)
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "notes.txt").write_text("mine")
+    with pytest.raises(TransCampError, match="holds 'notes.txt', not a run"):
+        train(cfg, data, progress=False)
+
+
+def test_the_config_file_is_never_replaced(scene, tmp_path, capsys):
+    from transcamp.cli import main
+
+    root, cache = scene
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(load_config("synth", tiny_overrides(root, cache))))
+    assert main(["train", "--config", str(run_dir / "config.yaml"), "--out", str(run_dir), "--force"]) == 2
+    assert "writing config.yaml there would replace the input file" in capsys.readouterr().err
+    assert (run_dir / "config.yaml").is_file()
+
+
+def test_a_second_train_into_a_locked_run_folder_is_refused(scene, tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from transcamp.cli import main
+
+    root, cache = scene
+    run_dir = tmp_path / "run"
+    code = ("import sys; from pathlib import Path; from transcamp.io import folder_lock\n"
+            "with folder_lock(Path(sys.argv[1]), '--out'):\n print('held', flush=True)\n sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(run_dir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        sets = [a for o in tiny_overrides(root, cache, "train.steps=1") for a in ("--set", o)]
+        assert main(["train", "--config", "synth", "--out", str(run_dir), "--no-progress", *sets]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and f"--out {run_dir}: in use by pid {holder.pid}" in lines[0], lines
+        assert sorted(p.name for p in run_dir.iterdir()) == [".transcamp.lock"]  # nothing written
+    finally:
+        holder.communicate("")
+    assert main(["train", "--config", "synth", "--out", str(run_dir), "--no-progress", *sets]) == 0  # released
+
+
+def test_resume_drops_a_metrics_row_cut_short_and_names_a_damaged_one(scene, tmp_path, capsys):
+    from transcamp.training.logs import MetricsLog
+
+    root, cache = scene
+    cfg = load_config("synth", tiny_overrides(root, cache, steps=3))
+    run_dir = tmp_path / "cut"
+    train(cfg, run_dir, max_steps=2, progress=False)
+    metrics = run_dir / "metrics.jsonl"
+    with open(metrics, "a") as fh:
+        fh.write('{"step": 3, "lo')  # a kill, or a full disk, in the middle of an append
+    result = train(load_config(run_dir / "config.yaml"), run_dir, resume=True, progress=False)
+    assert result.step == 3 and "dropped its last row, cut short" in capsys.readouterr().err
+    assert [json.loads(r)["step"] for r in metrics.read_text().splitlines()][:3] == [1, 2, 3]
+    metrics.write_text('{"step": 1}\n{"step": 2, "lo\n{"step": 3}\n')
+    with pytest.raises(TransCampError, match=r"metrics.jsonl, line 2: not a metrics row"):
+        MetricsLog(run_dir, True, resume_step=3)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from transcamp.errors import TransCampError
+from transcamp.errors import TransCampError, one_line
 from transcamp.metrics import Threshold
 
 SPEC_DIR = Path(__file__).resolve().parent / "captures"
@@ -119,7 +119,7 @@ def load_spec(text: str | Path) -> CaptureSpec:
     try:
         raw = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise TransCampError(f"{path}: cannot read the capture spec ({exc})") from None
+        raise TransCampError(f"{path}: cannot read the capture spec ({one_line(exc)})") from None
     if not isinstance(raw, dict):
         raise TransCampError(f"{path}: a capture spec is a mapping of keys ({', '.join(sorted(SPEC_KEYS))})")
     unknown = sorted(set(raw) - SPEC_KEYS)

@@ -23,9 +23,9 @@ import torch
 from torch import nn
 
 from ..config import FREEZE_MODES
-from ..errors import TransCampError
+from ..errors import TransCampError, one_line
 from .efficientnet_lite import EfficientNetLite0
-from .weights import BACKBONES, backbone_stats, lite0_weights_path
+from .weights import BACKBONES, backbone_stats, lite0_weights_path, read_torch_file
 
 log = logging.getLogger(__name__)
 
@@ -33,17 +33,13 @@ OUT_DIMS = {"efficientnet_lite0": 1280, "resnet18": 512, "resnet34": 512, "resne
 
 
 def _read_state_dict(path: Path) -> dict:
-    if not path.is_file():
-        raise TransCampError(f"backbone weights file {path} does not exist")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file becomes a user error
-        raise TransCampError(f"backbone weights file {path} could not be read: {exc}") from exc
+    obj = read_torch_file(path, "backbone.weights", "backbone weights file",
+                          "give a state dict of tensors (torch.save(model.state_dict(), PATH))")
     for key in ("state_dict", "model"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
     if not isinstance(obj, dict):
-        raise TransCampError(f"backbone weights file {path} holds no state dict")
+        raise TransCampError(f"backbone.weights {path}: the file holds no state dict")
     return {k[len("module."):] if k.startswith("module.") else k: v for k, v in obj.items()}
 
 
@@ -51,7 +47,8 @@ def _load_into(net: nn.Module, path: Path) -> None:
     try:
         net.load_state_dict(_read_state_dict(path), strict=True)
     except RuntimeError as exc:
-        raise TransCampError(f"backbone weights file {path} does not fit the architecture: {exc}") from exc
+        raise TransCampError(f"backbone.weights {path}: the weights do not fit the architecture: "
+                             f"{one_line(exc)}") from None
 
 
 class _ResNetBody(nn.Module):

@@ -503,6 +503,9 @@ def _quat_conj(q: torch.Tensor) -> torch.Tensor:
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Rotate ``v [...,3]`` by the unit quaternion ``q [...,4]``: ``v + 2w(u×v) + 2u×(u×v)``."""
+    if q.dtype != v.dtype:  # (under autocast one side may be bfloat16; torch.cross needs one dtype)
+        dtype = torch.promote_types(q.dtype, v.dtype)
+        q, v = q.to(dtype), v.to(dtype)
     w, u = q[..., :1], q[..., 1:]
     uv = torch.cross(u, v, dim=-1)
     return v + 2.0 * w * uv + 2.0 * torch.cross(u, uv, dim=-1)

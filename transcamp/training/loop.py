@@ -10,6 +10,9 @@ backbone trains with the rest (:func:`fine_tunes`).
 A run directory holds ``config.yaml`` (resolved), ``normalizer.json``, ``checkpoint.pt`` (atomic;
 everything needed to continue exactly: weights, optimizer, scheduler, step, RNG states, window
 sampler), ``metrics.jsonl`` / ``metrics.csv`` and TensorBoard events when tensorboard is installed.
+While a process trains in a run folder it holds the folder's lock (``io.folder_lock``): a second
+``train`` into it is refused. Without ``--resume`` the folder must be new, empty, or a run of the
+same config that saved no checkpoint; ``--force`` replaces another run (:func:`claim_run_dir`).
 Under ``torchrun`` (RANK/WORLD_SIZE set) the model is wrapped in DistributedDataParallel, windows
 are sharded by rank and only rank 0 writes files.
 """
@@ -19,16 +22,18 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 import threading
 import time
-from contextlib import nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import torch
 import torch.distributed as dist
+import yaml
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
@@ -37,6 +42,7 @@ from transcamp.config import CONFIG_DIR, VARIANTS, cache_root, load_config, need
 from transcamp.data import Part, load_parts
 from transcamp.errors import TransCampError
 from transcamp.hardware import resolve_device
+from transcamp.io import OutputKind, check_output, files_of, folder_lock, foreign_entries
 from transcamp.loss import describe_terms, nonfinite_terms
 from transcamp.metrics import pose_errors
 from transcamp.model.build import build_network, check_model_section, model_config
@@ -123,23 +129,77 @@ class _StopFlag:
         return False
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, main: bool) -> None:
-    ckpt = run_dir / "checkpoint.pt"
-    if resume and not ckpt.is_file():
-        raise TransCampError(f"--resume: {ckpt} does not exist (nothing to resume)")
-    if not resume and ckpt.exists():
-        raise TransCampError(f"--out {run_dir} already holds a run (checkpoint.pt): pass --resume to continue "
-                             "it or choose another --out")
-    if main:
+RUN_FOLDER = OutputKind("a run", folder=True,
+                       names=("config.yaml", "normalizer.json", "checkpoint.pt", "metrics.jsonl", "metrics.csv"))
+
+
+def _check_run_contents(run_dir: Path, cfg: dict, force: bool) -> None:
+    """A new run may start in ``run_dir`` (locked): empty, or a run of ``cfg`` itself that saved no
+    checkpoint (a restart loses nothing), or any run with ``force``, whose files are then removed."""
+    entries = foreign_entries(run_dir)
+    if not entries:
+        return
+    if force:
+        for name in RUN_FOLDER.names:
+            (run_dir / name).unlink(missing_ok=True)
+        for events in (run_dir / "tensorboard").glob("events.out.tfevents.*"):
+            events.unlink()
+        return
+    if "checkpoint.pt" in entries:
+        raise TransCampError(f"--out {run_dir} already holds a run (checkpoint.pt): pass --resume to continue it, "
+                             "--force to replace it, or choose another --out")
+    if "config.yaml" in entries or "metrics.jsonl" in entries:
         try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise TransCampError(f"--out {run_dir}: cannot create the run folder ({exc})") from exc
+            same = yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")) == cfg
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            same = False
+        if same:
+            return
+        raise TransCampError(f"--out {run_dir} holds another run (its config.yaml or metrics.jsonl, no checkpoint.pt "
+                             "yet): choose another --out, or pass --force to replace it")
+    more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
+    raise TransCampError(f"--out {run_dir}: the folder holds {entries[0]!r}{more}, not a run; choose a new or empty "
+                         "folder, or pass --force to train into it")
+
+
+@contextmanager
+def claim_run_dir(run_dir: Path, cfg: dict, resume: bool, force: bool, inputs: Iterable, dist_info: Dist,
+                  device) -> Iterator[None]:
+    """The run folder for the block to train in, checked by rank 0 and held under its lock
+    (``io.folder_lock``) until the block ends; every rank raises when rank 0 refuses it.
+
+    Refused: a file; a folder whose run files would replace one of ``inputs`` (without ``resume``:
+    the ``--config`` file, the ``--init-from`` checkpoint); ``resume`` without a checkpoint; a
+    folder another process trains in; and without ``resume``, what :func:`_check_run_contents` refuses.
+    """
+    refusal = None
+    with ExitStack() as stack:
+        if dist_info.main:
+            try:
+                check_output(run_dir, "--out", RUN_FOLDER, () if resume else inputs, force=True)
+                if resume and not (run_dir / "checkpoint.pt").is_file():
+                    raise TransCampError(f"--resume: {run_dir / 'checkpoint.pt'} does not exist (nothing to resume)")
+                stack.enter_context(folder_lock(run_dir, "--out"))
+                if not resume:
+                    _check_run_contents(run_dir, cfg, force)
+            except TransCampError as exc:
+                refusal = exc
+        if dist_info.enabled:
+            flag = torch.tensor([0.0 if refusal is None else 1.0], device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            if refusal is None and flag.item():
+                refusal = TransCampError(f"--out {run_dir}: refused on rank 0 (its message says why)")
+        if refusal is not None:
+            raise refusal
+        yield
 
 
 def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str | Path | None = None,
-          max_steps: int | None = None, progress: bool = True) -> TrainResult:
-    """Train (or resume) the run ``run_dir`` with the resolved config ``cfg``."""
+          max_steps: int | None = None, progress: bool = True, force: bool = False,
+          inputs: Iterable = ()) -> TrainResult:
+    """Train (or resume) the run ``run_dir`` with the resolved config ``cfg``, holding the folder
+    (:func:`claim_run_dir`; ``force``: replace another run there; ``inputs``: files the run must not
+    replace, such as its ``--config`` file)."""
     run_dir = Path(run_dir)
     check_model_section(cfg)
     if cfg["train"]["threads"]:
@@ -149,7 +209,13 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     device = resolve_device(str(cfg["train"]["device"]), dist_info.local_rank if dist_info.enabled else None)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    _prepare_run_dir(run_dir, resume, dist_info.main)
+    with claim_run_dir(run_dir, cfg, resume, force, files_of(init_from, *inputs), dist_info, device):
+        return _train(cfg, run_dir, resume, init_from, max_steps, progress, dist_info, device)
+
+
+def _train(cfg: dict, run_dir: Path, resume: bool, init_from, max_steps: int | None, progress: bool,
+           dist_info: Dist, device) -> TrainResult:
+    """:func:`train` in the folder it holds."""
     ckpt = load_checkpoint(run_dir / "checkpoint.pt", "--resume") if resume else None
     variant = cfg["model"]["variant"]
     seed = int(cfg["train"]["seed"])
@@ -183,7 +249,10 @@ def train(cfg: dict, run_dir: str | Path, resume: bool = False, init_from: str |
     loss_fn = build_loss(cfg["loss"])
     optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
     scheduler = build_scheduler(optimizer, cfg)
-    amp = bool(cfg["train"]["amp"])
+    amp = bool(cfg["train"]["amp"]) and (device.type == "cuda" or bool(cfg["train"]["amp_cpu"]))
+    if cfg["train"]["amp"] and not amp and show:
+        print(f"transcamp train: train.amp applies on CUDA only; on {device.type} the run trains in float32 "
+              "(train.amp_cpu=true autocasts there too, measured up to 10x slower)", file=sys.stderr)
     amp_dtype = torch.bfloat16 if cfg["train"]["amp_dtype"] == "bfloat16" else torch.float16
     if amp and device.type != "cuda" and amp_dtype != torch.bfloat16:
         raise TransCampError("train.amp on the CPU needs train.amp_dtype=bfloat16 (float16 autocast is CUDA only)")
@@ -352,6 +421,8 @@ def configure_parser(parser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set train.steps=500 (repeatable)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    parser.add_argument("--force", action="store_true",
+                        help="start afresh in an --out that holds another run (its files are removed) or other files")
     parser.add_argument("--init-from", metavar="CKPT", help="start from these weights (a checkpoint.pt or run "
                                                             "folder), e.g. a pretrained run; optimiser restarts")
     parser.add_argument("--seed", type=int, help="random seed (sets train.seed)")
@@ -392,7 +463,7 @@ def run(args) -> int:
         raise TransCampError(f"--max-steps must be positive, got {args.max_steps}")
     cfg, out = resolve_args(args)
     result = train(cfg, out, resume=args.resume, init_from=args.init_from, max_steps=args.max_steps,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, force=args.force, inputs=[args.config] if args.config else [])
     if int(os.environ.get("RANK", "0")) == 0:
         summary = {"run": str(result.run_dir), "step": result.step, "seconds": round(result.seconds, 2),
                    **result.metrics}

@@ -1,5 +1,5 @@
-"""Per-step costs of training a benchmark run, with and without this session's savings (BENCHMARKS.md,
-"Session 10"), on one thread:
+"""Per-step costs of training a benchmark run, with and without the savings of the parallel
+benchmark (CHANGELOG.md, 0.1.0, "parallel benchmark"), on one thread:
 
 - the optimiser step, fused (``build_optimizer``) against torch's per-tensor loop;
 - assembling a training window's graph, remembered (``GraphCache.graph``) against built again;
@@ -90,7 +90,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     cfg = run.config
     frames = run.training_frames()
-    cache = GraphCache(graph_cache_dir(frames, Path(cfg["cache"]["dir"])))
+    cache = GraphCache(graph_cache_dir(frames, Path(cfg["cache"]["dir"])), frames=frames)
     g = cfg["graph"]
     drawn = train_windows(frames, int(g["window"]), int(g["skip"]), num=200, rng=0)
     windows = [[frames[i].name for i in w] for w in drawn]

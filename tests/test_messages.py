@@ -4,11 +4,14 @@ weights, a state dict that does not fit."""
 from __future__ import annotations
 
 import os
+import warnings
 
 import pytest
 import torch
 import yaml
+from helpers import tiny_overrides
 
+from transcamp import cli
 from transcamp.config import load_config, parse_override
 from transcamp.errors import TransCampError, one_line
 from transcamp.model.backbones import build_backbone
@@ -51,3 +54,19 @@ def test_hostile_and_mismatched_backbone_weights_are_one_line(tmp_path):
     with pytest.raises(TransCampError) as info:
         build_backbone("resnet18", str(other))
     assert "\n" not in str(info.value) and "do not fit" in str(info.value)
+
+
+def test_train_with_hostile_backbone_weights_is_one_error_and_no_fallback(synth_scene, tmp_path, capsys):
+    """A bad weights file is the user's error: the ONNX runtime path does not warn and fall back to
+    PyTorch first (which then failed again), it stops with one line."""
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"state_dict": _Payload()}, hostile)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code = cli.main(["train", "--config", "synth", "--out", str(tmp_path / "run"),
+                         *[a for o in tiny_overrides(synth_scene, tmp_path / "cache", f"backbone.weights={hostile}")
+                           for a in ("--set", o)]])
+    assert code == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "backbone.weights" in err[0] and "could run code" in err[0], err
+    assert not [w for w in caught if "running it in PyTorch" in str(w.message)]

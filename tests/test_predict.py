@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
-from helpers import tiny_overrides
+from helpers import copy_test_images, tiny_overrides, tiny_run
 
 from transcamp.config import cache_root, load_config
 from transcamp.data import load_parts
-from transcamp.embeddings import FeatureStore, cache_key, compute_embeddings
+from transcamp.embeddings import FeatureStore, cache_key, compute_embeddings, frame_keys
 from transcamp.errors import TransCampError
+from transcamp.localize import localize
 from transcamp.model.build import build_network, model_config
 from transcamp.predict import predict_frames
 from transcamp.runs import Run, load_run
@@ -103,7 +107,7 @@ def test_retrieval_run_returns_training_poses(synth_scene, tmp_path):
     assert (extras["retrieved"] == np.arange(len(p.train))).all()
 
 
-def test_embedding_cache_is_reused_and_resumable(synth_scene, tmp_path):
+def test_embedding_cache_is_reused_and_resumable(synth_scene, tmp_path, capsys):
     from transcamp.datasets import load_dataset
 
     frames = load_dataset("7scenes", synth_scene).split("test")[:10]
@@ -116,11 +120,61 @@ def test_embedding_cache_is_reused_and_resumable(synth_scene, tmp_path):
     shards = sorted(folder.glob("shard-*.npz"))
     assert len(shards) == 3
     shards[1].write_bytes(b"cut short by a kill")
-    assert len(FeatureStore(folder).missing([f.name for f in frames])) == 4
+    assert len(FeatureStore(folder).missing(frame_keys(frames))) == 4
+    assert not shards[1].exists() and f"{shards[1]}: damaged cache file" in capsys.readouterr().err
     resumed = compute_embeddings(frames, tmp_path, "fake", "w", 64, batch_size=4, encoder=enc, progress=False)
     assert torch.equal(first, resumed) and enc.images == 14
     other_size = compute_embeddings(frames, tmp_path, "fake", "w", 32, encoder=enc, progress=False)
     assert enc.images == 24 and other_size.shape == first.shape
+
+
+def test_embeddings_follow_the_image_bytes(synth_scene, tmp_path):
+    """An image replaced under the same name is encoded again (its new features, not the old ones);
+    the unchanged images are read back, and a shard folder and file are private (0700, 0600)."""
+    import shutil
+
+    from transcamp.datasets import load_dataset
+
+    frames = load_dataset("7scenes", synth_scene).split("test")[:4]
+    moved = []
+    for f in frames:
+        shutil.copy(f.image, tmp_path / Path(f.image).name)
+        moved.append(dataclasses.replace(f, image=tmp_path / Path(f.image).name))
+    enc = FakeEncoder()
+    first = compute_embeddings(moved, tmp_path / "c", "fake", "w", 64, encoder=enc, progress=False)
+    shutil.copy(frames[3].image, moved[0].image)
+    again = compute_embeddings(moved, tmp_path / "c", "fake", "w", 64, encoder=enc, progress=False)
+    assert enc.images == 5 and torch.equal(again[1:], first[1:]) and torch.equal(again[0], first[3])
+    assert torch.equal(again, compute_embeddings(moved, tmp_path / "fresh", "fake", "w", 64, encoder=FakeEncoder(),
+                                                 progress=False))
+    folder = tmp_path / "c" / "embeddings" / cache_key("fake", "w", 64)
+    assert oct(folder.stat().st_mode & 0o777) == "0o700"
+    assert {oct(p.stat().st_mode & 0o777) for p in folder.iterdir()} == {"0o600"}
+
+
+def test_localize_with_a_cache_follows_replaced_images(tmp_path_factory, synth_scene, tmp_path):
+    """`transcamp localize --cache C` on a folder whose images were replaced (the same names, other
+    pictures) gives the new images' poses, those an empty cache gives, not the old images'; run
+    again on the unchanged folder, it reuses the cache and writes no new file there."""
+    run_dir = tiny_run(tmp_path_factory, synth_scene)
+    (tmp_path / "q").mkdir()
+    folder = copy_test_images(tmp_path / "q", synth_scene, 6)
+
+    def poses(label, cache):
+        r = localize(run_dir, folder, tmp_path / f"{label}.txt", sequential=True, window=3, device="cpu",
+                     intrinsics=synth_scene / "intrinsics.txt", progress=False, cache_dir=cache)
+        return np.concatenate([r.q, r.t], 1)
+
+    old = poses("old", tmp_path / "C")
+    images = sorted(folder.iterdir())
+    for path, data in zip(images, [p.read_bytes() for p in reversed(images)]):
+        path.write_bytes(data)
+    new = poses("new", tmp_path / "C")
+    np.testing.assert_allclose(new, poses("fresh", tmp_path / "D"), atol=1e-6)
+    assert not np.allclose(new, old, atol=1e-3)
+    files = {p: p.stat().st_mtime_ns for p in (tmp_path / "C").rglob("*.np[yz]")}
+    np.testing.assert_allclose(poses("again", tmp_path / "C"), new, atol=1e-6)
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "C").rglob("*.np[yz]")} == files
 
 
 def test_augmented_copies(synth_scene, tmp_path):

@@ -144,7 +144,8 @@ def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, ca
     pairs = _candidate_pairs(anchor_frames, nodes, index)
     wanted = sorted({(a, b) if a <= b else (b, a) for a, b in pairs if a != b})
     if sources:
-        target = GraphCache(graph_cache_dir(list(frames.values()), cache_root), graph_settings(graph_cfg))
+        target = GraphCache(graph_cache_dir(list(frames.values()), cache_root), graph_settings(graph_cfg),
+                            frames=list(frames.values()))
         for folder, names in sources:
             target.adopt_features(folder, [(there, here) for there, here in names if here in frames])
     cache = prepare_graph_cache(list(frames.values()), cache_root, graph_cfg, progress=progress, pairs=wanted,

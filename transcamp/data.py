@@ -81,8 +81,9 @@ def load_parts(cfg: dict, cache_root: Path, device, progress: bool = True, need_
         graph = None
         if need_graph:
             graph = prepare_graph_cache(train, cache_root, cfg["graph"], progress)
-            if test:
+            if test:  # (in the same folder: the training cache answers for the test frames too, in validation)
                 prepare_graph_cache(test, cache_root, cfg["graph"], progress)
+                graph.add_frames(test)
         parts.append(Part(dataset_label(d), ds.units, train, test, normalizer, train_feats, test_feats, graph,
                           copies=1 + copies, images=images, validation=ds.validation))
     return parts

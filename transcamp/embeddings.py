@@ -3,9 +3,12 @@
 With a frozen backbone (the default on CPU) the network only ever sees each image through its
 pooled feature vector, so the features are computed once per frame and stored under
 ``cache_dir/embeddings/<key>/`` where ``key`` names the backbone, its weights and the image size;
-inside, shard files (``shard-NNNNNN.npz``: ``names`` and ``features``; ``.pt`` shards of older
-caches are still read) map frame names to features. Work is saved after every batch, so an
-interrupted computation resumes where it stopped. With a runtime other than PyTorch and its
+inside, shard files (``shard-NNNNNN.npz``: ``names``, ``digests`` and ``features``) map each frame's
+name and the digest of its image's bytes (``digests.image_digest``) to its features, so that an
+image replaced under the same name is encoded again. Work is saved after every batch, so an
+interrupted computation resumes where it stopped. A shard that cannot be read as written (cut
+short by a kill, flipped bytes, other arrays; also one of an older version, keyed by name only)
+is deleted with a warning and its frames encoded again. With a runtime other than PyTorch and its
 export cached, nothing here imports torch (``as_numpy=True``; docs/usage.md, "Localize without torch").
 
 Augmentation with a frozen backbone means cached features of photometrically augmented copies:
@@ -26,16 +29,26 @@ import contextlib
 import hashlib
 import re
 import warnings
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from transcamp.digests import image_digest
 from transcamp.errors import TransCampError
-from transcamp.io import dataset_cache_dir, write_atomic_npz
+from transcamp.io import (
+    DamagedCacheFile,
+    dataset_cache_dir,
+    discard_damaged,
+    private_dir,
+    read_cache_npz,
+    write_atomic_npz,
+)
 from transcamp.lazy_torch import torch
 from transcamp.model.runtime import (
+    ExportFailed,
     device_type,
     load_runtime_backbone,
     pooled_backbone,
@@ -46,6 +59,7 @@ from transcamp.model.runtime import (
 from transcamp.preprocess import augmented_copy, load_image
 
 _SHARD_RE = re.compile(r"^shard-(\d+)\.(npz|pt)$")
+SHARD_SPEC = {"names": ("U", ("N",)), "digests": ("U", ("N",)), "features": (np.float32, ("N", None))}
 
 
 def cache_key(backbone: str, weights: str | None, short_side: int, copy: int = 0, seed: int = 0,
@@ -60,13 +74,20 @@ def cache_key(backbone: str, weights: str | None, short_side: int, copy: int = 0
     return f"{key}-aug{copy}-seed{seed}" + (f"-crop{float(crop):g}" if crop > 0 else "")
 
 
+def frame_keys(frames: Sequence) -> list[tuple[str, str]]:
+    """The keys of ``frames`` in a :class:`FeatureStore`: name and image digest."""
+    return [(f.name, image_digest(f.image)) for f in frames]
+
+
 class FeatureStore:
-    """Name -> feature vector store in one folder of shard files (append-only, resumable)."""
+    """(frame name, image digest) -> feature vector store in one folder of shard files
+    (append-only, resumable, private: 0700 and 0600)."""
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
-        self.features: dict[str, np.ndarray] = {}
+        self.features: dict[tuple[str, str], np.ndarray] = {}
         self._next = 0
+        shards = []
         if self.folder.exists():
             for path in sorted(self.folder.iterdir()):
                 m = _SHARD_RE.match(path.name)
@@ -74,34 +95,37 @@ class FeatureStore:
                     continue
                 self._next = max(self._next, int(m.group(1)) + 1)
                 try:
-                    names, feats = _read_shard(path)
-                except Exception:
-                    continue  # a shard cut short by a kill: its frames are recomputed
-                for name, feat in zip(names, feats):
-                    self.features[name] = feat
+                    if m.group(2) == "pt":
+                        raise DamagedCacheFile(path, "a shard of an older version, keyed by frame name only")
+                    shards.append((path, read_cache_npz(path, SHARD_SPEC)))
+                except DamagedCacheFile as exc:
+                    discard_damaged(exc)
+        widths = Counter(z["features"].shape[1] for _, z in shards)
+        for path, z in shards:
+            width = z["features"].shape[1]
+            if width != widths.most_common(1)[0][0]:
+                discard_damaged(DamagedCacheFile(path, f"features {width} wide, the other shards' "
+                                                       f"{widths.most_common(1)[0][0]}"))
+                continue
+            for name, digest, feat in zip(z["names"], z["digests"], z["features"]):
+                self.features[(str(name), str(digest))] = feat
 
-    def missing(self, names: Sequence[str]) -> list[str]:
-        return [n for n in names if n not in self.features]
+    def missing(self, keys: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+        return [k for k in keys if k not in self.features]
 
-    def add(self, names: Sequence[str], feats: np.ndarray) -> None:
+    def add(self, keys: Sequence[tuple[str, str]], feats: np.ndarray) -> None:
         """Store a batch and write it to a new shard at once (temp file + rename)."""
         feats = np.ascontiguousarray(feats, dtype=np.float32)
-        write_atomic_npz(self.folder / f"shard-{self._next:06d}.npz", names=np.asarray(list(names), dtype=str),
-                         features=feats)
+        private_dir(self.folder)
+        write_atomic_npz(self.folder / f"shard-{self._next:06d}.npz", private=True,
+                         names=np.asarray([k[0] for k in keys], dtype=str),
+                         digests=np.asarray([k[1] for k in keys], dtype=str), features=feats)
         self._next += 1
-        for name, feat in zip(names, feats):
-            self.features[name] = feat
+        for key, feat in zip(keys, feats):
+            self.features[key] = feat
 
-    def stack(self, names: Sequence[str]) -> np.ndarray:
-        return np.stack([self.features[n] for n in names])
-
-
-def _read_shard(path: Path) -> tuple[list[str], np.ndarray]:
-    if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            return [str(n) for n in z["names"]], np.asarray(z["features"], np.float32)
-    shard = torch.load(path, map_location="cpu", weights_only=True)  # an older cache's shard
-    return list(shard["names"]), shard["features"].float().numpy()
+    def stack(self, keys: Sequence[tuple[str, str]]) -> np.ndarray:
+        return np.stack([self.features[k] for k in keys])
 
 
 class BackboneEncoder:
@@ -125,7 +149,7 @@ class BackboneEncoder:
             try:
                 self.session = load_runtime_backbone(name, str(weights), self.runtime, self._torch_backbone,
                                                      self.threads, export_folder)
-            except TransCampError as exc:
+            except ExportFailed as exc:
                 if requested_runtime(runtime) != "auto":
                     raise
                 warnings.warn(f"backbone {name}: {exc}; running it in PyTorch", stacklevel=2)
@@ -196,11 +220,12 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
     if len(set(names)) != len(names):
         raise TransCampError("compute_embeddings: frame names are not unique (the cache is keyed by name)")
     by_name = {f.name: f for f in frames}
+    keys = frame_keys(frames)
     root = Path(cache_dir) / "embeddings"
     out = []
     for copy in range(copies + 1):
         store = FeatureStore(root / cache_key(backbone, weights, short_side, copy, seed, crop))
-        todo = store.missing(names)
+        todo = store.missing(keys)
         if todo:
             if encoder is None:
                 encoder = BackboneEncoder(backbone, weights, short_side, device, runtime, threads)
@@ -209,7 +234,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
             for start in range(0, len(todo), batch_size):
                 chunk = todo[start:start + batch_size]
                 images = []
-                for name in chunk:
+                for name, _ in chunk:
                     try:
                         img = load_image(by_name[name].image, short_side=short_side)
                     except TransCampError:
@@ -221,7 +246,7 @@ def compute_embeddings(frames: Sequence, cache_dir: str | Path, backbone: str = 
                 store.add(chunk, _encode_mixed(encoder, images))
                 bar.update(len(chunk))
             bar.close()
-        out.append(store.stack(names))
+        out.append(store.stack(keys))
     feats = out[0] if copies == 0 else np.stack(out)
     return feats if as_numpy else torch.from_numpy(feats)
 

@@ -83,12 +83,21 @@ def write_atomic_bytes(path: str | Path, data: bytes, private: bool = False) -> 
 
 
 def private_dir(path: str | Path) -> Path:
-    """Create ``path`` (and its parents) as a folder only its user can enter (0700), and refuse one
-    that another user owns: caches hold artefacts that are loaded and trusted after their digest
-    check, so nobody else may write them."""
+    """Create ``path`` as a folder only its user can enter (0700), every missing folder above it
+    0700 too (the cache root among them, when it is made: ``mkdir -p`` would leave it 0755), and
+    refuse one that another user owns: caches hold artefacts that are loaded and trusted after
+    their digest check, so nobody else may write them."""
     path = Path(path)
+    missing, above = [], path
+    while not above.exists() and above.parent != above:
+        missing.append(above)
+        above = above.parent
     try:
-        path.mkdir(parents=True, exist_ok=True, mode=0o700)
+        for folder in reversed(missing):
+            try:
+                folder.mkdir(mode=0o700)
+            except FileExistsError:
+                pass
         st = path.stat()
     except OSError as exc:
         raise TransCampError(f"{path}: cannot create the cache folder ({exc.strerror or exc})") from exc
@@ -375,24 +384,6 @@ def dataset_cache_dir(cache_root: str | Path, frames) -> Path:
     first = sorted(roots)[0].rstrip("/\\")
     digest = hashlib.sha1("\n".join(sorted(roots)).encode()).hexdigest()[:10]
     return Path(cache_root) / f"{Path(first).name or 'data'}-{digest}"
-
-
-def private_cache_dir(path: str | Path) -> Path:
-    """``path`` as a cache folder of this user's (:func:`private_dir`), every missing folder above it
-    created 0700 too: the cache root among them, when it is made (``mkdir -p`` would leave it 0755)."""
-    path = Path(path)
-    missing, above = [], path
-    while not above.exists() and above.parent != above:
-        missing.append(above)
-        above = above.parent
-    for folder in reversed(missing):
-        try:
-            folder.mkdir(mode=0o700)
-        except FileExistsError:
-            pass
-        except OSError as exc:
-            raise TransCampError(f"{folder}: cannot create the cache folder ({exc.strerror or exc})") from exc
-    return private_dir(path)
 
 
 # --------------------------------------------------------------------------- damaged cache files

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from transcamp.config import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph import prepare as prep
 from transcamp.graph import workers
@@ -56,18 +57,18 @@ def test_graph_from_cache_equals_direct_computation(prepared, frames):
     )
     assert direct.num_edges == 3
     assert cache.graph(names).equals(direct)
-    assert GraphCache(d).graph(names).equals(direct)  # settings read back from current.json
+    assert GraphCache(d, frames=frames).graph(names).equals(direct)  # settings read back from current.json
 
 
 def test_kept_matches_are_those_on_disk_and_not_read_back(frames, tmp_path):
     """keep=True answers from memory what it computed: the same graph as the files give."""
     names = [f.name for f in frames[:4]]
     kept = prepare_frames(frames[:4], tmp_path, SETTINGS, pairs="temporal", k=2, progress=False, keep=True)
-    from_disk = GraphCache(tmp_path).graph(names)
+    from_disk = GraphCache(tmp_path, frames=frames[:4]).graph(names)
     for f in kept.match_dir.glob("*.npz"):
         f.unlink()
     assert kept.graph(names).equals(from_disk)
-    assert GraphCache(tmp_path).graph(names).num_edges == 0   # (the files are gone: not read back)
+    assert GraphCache(tmp_path, frames=frames[:4]).graph(names).num_edges == 0   # (the files are gone: not read back)
     a, b = names[0], names[1]
     m, back = kept.match(a, b), kept.match(b, a)
     assert np.array_equal(back.idx, m.idx[:, ::-1]) and np.allclose(back.rel_init, m.rel_inverse)
@@ -113,7 +114,7 @@ def test_match_files_and_windows_are_read_once_and_shared_read_only(frames, tmp_
     a, b, c = (f.name for f in frames[:3])
     path = cache.pair_path(a, b)
     first = workers.read_match_file(path)
-    assert workers.read_match_file(path) is first and GraphCache(tmp_path).match(a, b) is first[0]
+    assert workers.read_match_file(path) is first and GraphCache(tmp_path, frames=frames[:3]).match(a, b) is first[0]
     with pytest.raises(ValueError, match="read-only"):
         first[0].xy_i[0, 0] = 0
     with np.load(path) as z:
@@ -169,7 +170,7 @@ def test_interrupted_prepare_resumes_only_missing_work(frames, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         prepare_frames(sub, tmp_path, SETTINGS, k=2, progress=False, callback=boom)
-    cache = GraphCache(tmp_path, SETTINGS)
+    cache = GraphCache(tmp_path, SETTINGS, frames=sub)
     done = sorted(cache.match_dir.glob("*.npz"))
     assert len(done) == 3 and not list(tmp_path.rglob("*.tmp-*"))
     stamps = {p: p.stat().st_mtime_ns for p in done}
@@ -184,6 +185,45 @@ def test_interrupted_prepare_resumes_only_missing_work(frames, tmp_path):
     victim.unlink()
     third = prepare_frames(sub, tmp_path, SETTINGS, k=2, progress=False)
     assert third.last_run["pairs_computed"] == 1 and victim.exists()
+
+
+def test_files_are_keyed_by_image_content(frames, tmp_path):
+    """An image replaced under the same name gets new features and matches (those of its new bytes),
+    the others are reused; a cache that knew the old bytes forgets what it held of them."""
+    folder = tmp_path / "images"
+    folder.mkdir()
+    copies = []
+    for f in frames[:3]:
+        (folder / Path(f.image).name).write_bytes(Path(f.image).read_bytes())
+        copies.append(Frame(f.name, folder / Path(f.image).name, f.sequence, f.index, f.K))
+    names = [f.name for f in copies]
+    first = prepare_frames(copies, tmp_path / "c", SETTINGS, k=2, progress=False)
+    before = first.graph(names)
+    copies[1].image.write_bytes(Path(frames[6].image).read_bytes())
+    again = prepare_frames(copies, tmp_path / "c", SETTINGS, k=2, progress=False)
+    assert again.last_run["features_computed"] == 1 and again.last_run["pairs_computed"] == 2
+    assert again.last_run["pairs_reused"] == 1
+    fresh = prepare_frames(copies, tmp_path / "fresh", SETTINGS, k=2, progress=False)
+    assert again.graph(names).equals(fresh.graph(names)) and not again.graph(names).equals(before)
+    assert again.summary["num_edges"] == fresh.summary["num_edges"]
+    first.add_frames(copies)   # (the first cache learns of the new bytes: its windows are assembled again)
+    assert first.graph(names).equals(fresh.graph(names))
+    unchanged = prepare_frames(copies, tmp_path / "c", SETTINGS, k=2, progress=False)
+    assert unchanged.last_run["features_computed"] == 0 and unchanged.last_run["pairs_computed"] == 0
+
+
+def test_cache_files_and_folders_are_private(frames, tmp_path):
+    """Cache folders 0700 (the cache root too, when prepare creates it) and files 0600."""
+    root = tmp_path / "new-root"
+    cache = prep.prepare_graph_cache(frames[:3], root, {**DEFAULTS["graph"], **SETTINGS.to_dict(), "neighbours": 1},
+                                     progress=False)
+    assert oct(root.stat().st_mode & 0o777) == "0o700"
+    folders = [p for p in root.rglob("*") if p.is_dir()]
+    files = [p for p in root.rglob("*") if p.is_file()]
+    assert folders and files
+    assert {oct(p.stat().st_mode & 0o777) for p in folders} == {"0o700"}
+    assert {oct(p.stat().st_mode & 0o777) for p in files} == {"0o600"}
+    assert cache.summary["num_pairs"] == 2
 
 
 def test_settings_change_invalidates(frames, tmp_path):
@@ -209,12 +249,12 @@ def test_features_are_adopted_from_another_cache_of_the_same_settings(prepared, 
     names, so prepare extracts nothing; other settings, its own folder and files it has are skipped."""
     cache, folder = prepared
     renamed = [Frame(f"@q/{f.name}", f.image, f.sequence, f.index, f.K) for f in frames[:3]]
-    target = GraphCache(tmp_path, SETTINGS)
+    target = GraphCache(tmp_path, SETTINGS, frames=renamed)
     names = [(f.name, r.name) for f, r in zip(frames[:3], renamed)] + [("never/prepared.png", "@q/x.png")]
     assert target.adopt_features(folder, names) == 3
     assert target.adopt_features(folder, names) == 0                          # already there
-    assert GraphCache(tmp_path / "orb", GraphSettings(**{**SETTINGS.to_dict(), "features": "orb"})).adopt_features(
-        folder, names) == 0
+    assert GraphCache(tmp_path / "orb", GraphSettings(**{**SETTINGS.to_dict(), "features": "orb"}),
+                      frames=renamed).adopt_features(folder, names) == 0
     assert cache.adopt_features(folder, [(f.name, f.name + "x") for f in frames]) == 0   # its own folder
     again = prepare_frames(renamed, tmp_path, SETTINGS, k=1, progress=False)
     assert again.last_run["features_computed"] == 0 and again.last_run["features_reused"] == 3
@@ -300,7 +340,7 @@ def test_cli_prepare_prints_statistics(frames, tmp_path, monkeypatch, capsys):
     assert "edges per node" in out and "m_ij on edges" in out and "per pair" in out
     assert calls == {"fmt": "kitti", "root": Path("R"), "scene": None, "split_every": 5}
     folder = prep.graph_cache_dir(frames[:4], tmp_path)  # the layout training uses
-    assert GraphCache(folder).graph([f.name for f in frames[:2]]).num_edges == 1
+    assert GraphCache(folder, frames=frames[:2]).graph([f.name for f in frames[:2]]).num_edges == 1
     assert GraphCache(folder).settings == prep.graph_settings(prep.config_from_args(args)["graph"])
 
 

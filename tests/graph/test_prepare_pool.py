@@ -119,3 +119,21 @@ def test_fork_with_a_dropped_runtime_session_does_not_hang():
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+
+
+def test_a_damaged_feature_file_a_worker_reads_is_computed_again(frames, tmp_path, capsys):
+    """A feature file found damaged in a worker process (the matching reads it there) is deleted
+    with a warning naming it, computed again by the parent, and the matching resumes: the cache
+    is the serial one."""
+    serial = prepare(frames, tmp_path / "serial", 1)
+    cache = GraphCache(tmp_path / "pool", SETTINGS, frames=frames)
+    cache.prepare(frames, [], progress=False, workers=2)
+    victim = cache.feature_path(frames[2].name)
+    victim.write_bytes(victim.read_bytes()[:-64])
+    capsys.readouterr()
+    pooled = prepare(frames, tmp_path / "pool", 2)
+    assert f"transcamp: warning: {victim.absolute()}: damaged cache file" in capsys.readouterr().err
+    for a, b in ((serial.feature_dir, pooled.feature_dir), (serial.match_dir, pooled.match_dir)):
+        ca, cb = contents(a), contents(b)
+        assert ca.keys() == cb.keys()
+        assert all(np.array_equal(ca[n][k], cb[n][k]) for n in ca for k in ca[n])

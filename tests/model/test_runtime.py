@@ -111,7 +111,7 @@ def test_failed_export_falls_back_to_pytorch_only_for_auto(monkeypatch, tmp_path
     monkeypatch.setattr(rt, "AUTO_ORDER", ("onnxruntime",))
 
     def broken(backbone):
-        raise TransCampError("backbone export to ONNX failed: test")
+        raise rt.ExportFailed("backbone export to ONNX failed: test")
 
     monkeypatch.setattr(rt, "export_onnx_bytes", broken)
     with pytest.warns(UserWarning, match="running it in PyTorch"):

@@ -75,3 +75,26 @@ def test_intrinsics_are_required(synth_map, tmp_path):
     cache = prepare_graph_cache(no_k, tmp_path, graph_config(synth_map.root), progress=False)
     with pytest.raises(TransCampError, match="intrinsics"):
         build_map(no_k, cache, RefineSettings(), progress=False)
+
+
+def test_map_is_keyed_by_the_training_images(synth_map, tmp_path):
+    """A training image replaced under the same name gives another map file (and other map pairs),
+    built from the new image's features; unchanged, the map is read back, not built again."""
+    import shutil
+
+    train = synth_map.train[:8]
+    settings = RefineSettings(map_neighbours=3)
+    before = build_map(train, synth_map.train_cache, settings, progress=False)
+    moved = tmp_path / "moved.color.png"
+    shutil.copy(synth_map.train[20].image, moved)
+    swapped = [dataclasses.replace(train[0], image=moved)] + train[1:]
+    cache = prepare_graph_cache(swapped, synth_map.cache_root, synth_map.graph_cfg, progress=False)
+    assert map_path(cache, settings, swapped) != before.path
+    after = build_map(swapped, cache, settings, progress=False)
+    assert after.path != before.path and after.path.exists() and before.path.exists()
+    assert not np.array_equal(cache.keypoints(train[0].name).xy, synth_map.train_cache.keypoints(train[0].name).xy)
+    assert not np.array_equal(after.obs_kp[after.obs_view == 0], before.obs_kp[before.obs_view == 0])
+    again = build_map(swapped, cache, settings, progress=False, callback=lambda *a: pytest.fail("rebuilt"))
+    assert again.stats == after.stats
+    assert oct(after.path.stat().st_mode & 0o777) == "0o600"
+    assert oct(map_folder(cache).stat().st_mode & 0o777) == "0o700"

@@ -3,18 +3,24 @@
 Layout of one dataset's graph cache (``CACHE/<dataset>-<hash>/graph``, see ``io.dataset_cache_dir``)::
 
     current.json                 settings of the last prepare (read by ``GraphCache(folder)``)
-    features-<fhash>/            one ``<name>-<sha1>.npz`` per frame (xy, desc, size, scale, global, seconds)
-    matches-<mhash>/             one ``<sha1 of the pair>.npz`` per matched pair, edge or not
-                                 (idx, xy_i, xy_j, num_inliers, num_matches, score, rel_init, seconds)
+    features-<fhash>/            one ``<name>-<key>.npz`` per frame (xy, desc, size, scale, global, seconds)
+    matches-<mhash>/             one ``<sha1 of the two frame keys>.npz`` per matched pair, edge or not
+                                 (idx, xy_i, xy_j, num_inliers, num_matches, score, rel_init, seconds, names)
     matches-<mhash>/stats.json   graph statistics of the last prepare
     stats/<key>.json             the statistics of each frame set and pair list summarised
                                  (:meth:`GraphCache.cached_stats`)
 
 ``fhash`` hashes the feature settings, ``mhash`` the feature and matching settings, so changing the
 matcher keeps the features and changing anything gives new folders (old ones stay until deleted).
-Every file is written atomically (``io.write_atomic_*``): a file that exists is complete, and an
-interrupted prepare resumes where it stopped. Entries are keyed by frame name (the path relative
-to the dataset root), hence one cache folder per dataset.
+A frame's key hashes its name (the path relative to the dataset root, hence one cache folder per
+dataset) and its image's bytes (``digests.image_digest``): an image replaced under the same name
+gets new feature and match files. Names stay the identity in memory, so a cache answers for the
+frames it was given (``frames=``, :meth:`GraphCache.add_frames`, :meth:`GraphCache.prepare`).
+
+Every file is written atomically (``io.write_atomic_*``) and privately (0600, folders 0700): a file
+that exists is complete, and an interrupted prepare resumes where it stopped. A file that cannot
+be read back as written (cut short, a zip CRC-32 that disagrees, other arrays) is deleted with
+a warning and computed again.
 """
 
 from __future__ import annotations
@@ -32,23 +38,35 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from transcamp.digests import image_digest
 from transcamp.errors import TransCampError
 from transcamp.graph.features import FEATURE_KEYS, GLOBAL_SIZE, Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch
 from transcamp.graph.settings import GraphSettings
 from transcamp.graph.viewgraph import FIELDS, ViewGraph, build_graph
 from transcamp.graph.workers import (
+    KEYPOINT_KEYS,
     PAIR_CHUNK,
     features_task,
+    keypoints_of,
     pair_arrays,
     pair_match,
     pairs_task,
-    read_keypoints,
+    read_features,
     read_match_file,
     resolve_workers,
     worker_pool,
 )
-from transcamp.io import write_atomic_bytes, write_atomic_json, write_atomic_npz
+from transcamp.io import (
+    DamagedCacheFile,
+    discard_damaged,
+    private_dir,
+    read_checked_json,
+    write_atomic_bytes,
+    write_atomic_json,
+    write_atomic_npz,
+    write_checked_json,
+)
 from transcamp.lazy_torch import torch
 from transcamp.poses import quat_angle, relative_qt
 
@@ -56,13 +74,14 @@ PAIR_MODES = ("temporal", "retrieval", "all")
 GRAPH_MEMO = 4096  # windows GraphCache.graph keeps (8 KB each at 4 frames and 32 correspondences)
 
 
-def _frame_key(name: str) -> str:
+def _frame_key(name: str, digest: str) -> str:
+    """A frame's file name: the end of its name (for people) and a hash of its name and image digest."""
     tail = re.sub(r"[^A-Za-z0-9._-]+", "_", name)[-60:]
-    return f"{tail}-{hashlib.sha1(name.encode()).hexdigest()[:10]}"
+    return f"{tail}-{hashlib.sha1(f'{name}|{digest}'.encode()).hexdigest()[:16]}"
 
 
-def _pair_key(a: str, b: str) -> str:
-    return hashlib.sha1(f"{a}\n{b}".encode()).hexdigest()[:24]
+def _pair_key(key_a: str, key_b: str) -> str:
+    return hashlib.sha1(f"{key_a}\n{key_b}".encode()).hexdigest()[:24]
 
 
 def canonical(a: str, b: str) -> tuple[str, str]:
@@ -102,10 +121,11 @@ def prefetch_features(cache_dir: str | Path, settings: GraphSettings, frames: Se
     feature arrays by frame name done already with these settings (``FeatureThread.collect()``),
     written first.
     """
-    cache = GraphCache(cache_dir, settings)
+    frames = list(frames)
+    cache = GraphCache(cache_dir, settings, frames=frames)
     if computed:
         cache.write_features(computed)
-    return FeaturePrefetch(cache, list(frames), workers)
+    return FeaturePrefetch(cache, frames, workers)
 
 
 def select_pairs(
@@ -176,11 +196,12 @@ class GraphCache:
     """Features and matches of a frame set on disk; ``graph(names)`` assembles a window.
 
     ``settings`` None reads those of the last prepare in ``cache_dir`` (``current.json``).
+    ``frames``: the frames it answers for (:meth:`add_frames`; :meth:`prepare` adds its own).
     """
 
     def __init__(
         self, cache_dir: str | Path, settings: GraphSettings | None = None, keypoint_memo: int = 128,
-        keep_computed: bool = False, persist: bool = True,
+        keep_computed: bool = False, persist: bool = True, frames: Sequence = (),
     ):
         """``keep_computed``: hold the matches :meth:`prepare` computes in memory, for a caller
         that reads them back at once (``localize``: 1-2 ms a pair saved), as well as writing them.
@@ -198,20 +219,25 @@ class GraphCache:
                 raise TransCampError(f"{cur}: no prepared graph cache here (run `transcamp prepare` first)")
             try:
                 settings = GraphSettings.from_dict(json.loads(cur.read_text())["settings"])
-            except (ValueError, KeyError, TypeError) as exc:
-                raise TransCampError(f"{cur}: unreadable cache settings ({exc})") from exc
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise TransCampError(f"{cur}: unreadable cache settings ({exc}); delete it and run "
+                                     "`transcamp prepare` again") from exc
         self.settings = settings
         self.feature_dir = self.root / f"features-{settings.feature_hash()}"
         self.match_dir = self.root / f"matches-{settings.match_hash()}"
         try:
+            private_dir(self.root)
             for d, keys in ((self.feature_dir, FEATURE_KEYS), (self.match_dir, None)):
-                d.mkdir(parents=True, exist_ok=True)
+                private_dir(d)
                 meta = d / "settings.json"
                 if not meta.exists():
                     sd = settings.to_dict()
-                    write_atomic_json(meta, {k: sd[k] for k in keys} if keys else sd, sort_keys=True)
+                    write_atomic_json(meta, {k: sd[k] for k in keys} if keys else sd, sort_keys=True, private=True)
         except OSError as exc:
             raise TransCampError(f"{self.root}: cannot create the cache folder ({exc})") from exc
+        self._frames: dict[str, object] = {}
+        self._digests: dict[str, str] = {}
+        self._keys: dict[str, str] = {}
         self._kp: OrderedDict[str, Keypoints] = OrderedDict()
         self._kp_memo = keypoint_memo
         self._sizes: dict[str, tuple[int, int]] = {}
@@ -221,38 +247,71 @@ class GraphCache:
         self.last_run: dict = {}
         self.pairs: list[tuple[str, str]] = []
         self.summary: dict = {}
+        self.add_frames(frames)
 
-    # paths ----------------------------------------------------------------
+    # frames and paths -----------------------------------------------------
+    def add_frames(self, frames: Sequence) -> None:
+        """Answer for ``frames`` (by name) from now on: their files are keyed by name and image bytes.
+
+        A frame whose image changed since it was added gets new keys, and what this cache
+        remembered in memory is forgotten."""
+        for f in frames:
+            digest = image_digest(f.image)
+            if self._digests.get(f.name, digest) != digest:
+                for memo in (self._kp, self._sizes, self._pairs, self._pair_seconds, self._graphs):
+                    memo.clear()
+            self._frames[f.name], self._digests[f.name] = f, digest
+            self._keys[f.name] = _frame_key(f.name, digest)
+
+    def frame_key(self, name: str) -> str:
+        """The on-disk key of frame ``name`` (its name and image digest)."""
+        key = self._keys.get(name)
+        if key is None:
+            raise TransCampError(f"graph cache {self.root}: frame {name!r} is not one of the frames it was given "
+                                 "(GraphCache(frames=) or add_frames)")
+        return key
+
     def feature_path(self, name: str) -> Path:
-        return self.feature_dir / f"{_frame_key(name)}.npz"
+        return self.feature_dir / f"{self.frame_key(name)}.npz"
+
+    def pair_key(self, a: str, b: str) -> str:
+        """The on-disk key of the pair of frames ``a``, ``b`` (either order): from both frames' keys."""
+        a, b = canonical(a, b)
+        return _pair_key(self.frame_key(a), self.frame_key(b))
 
     def pair_path(self, a: str, b: str) -> Path:
-        return self.match_dir / f"{_pair_key(*canonical(a, b))}.npz"
+        return self.match_dir / f"{self.pair_key(a, b)}.npz"
 
     def has_features(self, name: str) -> bool:
-        return self.feature_path(name).exists()
+        return name in self._keys and self.feature_path(name).exists()
 
     def has_pair(self, a: str, b: str) -> bool:
+        """Whether the pair was matched (False for a frame this cache was not given)."""
+        if a not in self._keys or b not in self._keys:
+            return False
         return (not self.persist and self._pairs.get(canonical(a, b)) is not None) or self.pair_path(a, b).exists()
 
     # features -------------------------------------------------------------
     def adopt_features(self, source_dir: str | Path, names: Sequence[tuple[str, str]]) -> int:
         """Take the feature files another graph cache folder already holds for the same images, so
-        that they are not extracted again: ``names`` are ``(name there, name here)`` pairs. Only
-        files of the same feature settings are taken (hard links, or copies across file systems);
-        frames this cache has already are left alone. Returns how many were taken."""
+        that they are not extracted again: ``names`` are ``(name there, name here)`` pairs (those
+        whose frame here is not among this cache's frames are left out). Only files of the same
+        feature settings are taken (hard links, or copies across file systems); frames this cache
+        has already are left alone. Returns how many were taken."""
         source = Path(source_dir) / self.feature_dir.name
         if not source.is_dir() or source.resolve() == self.feature_dir.resolve():
             return 0
         taken = 0
         for there, here in names:
-            src, dst = source / f"{_frame_key(there)}.npz", self.feature_path(here)
+            if here not in self._digests:
+                continue
+            src, dst = source / f"{_frame_key(there, self._digests[here])}.npz", self.feature_path(here)
             if dst.exists() or not src.is_file():
                 continue
             try:
                 os.link(src, dst)
             except OSError:
-                write_atomic_bytes(dst, src.read_bytes())
+                write_atomic_bytes(dst, src.read_bytes(), private=True)
             taken += 1
         return taken
 
@@ -261,7 +320,7 @@ class GraphCache:
         with these settings), by frame name; frames this cache has already are left alone."""
         todo = [name for name in computed if not self.has_features(name)]
         for name in todo:
-            write_atomic_npz(self.feature_path(name), **computed[name])
+            write_atomic_npz(self.feature_path(name), private=True, **computed[name])
         return len(todo)
 
     def _checked_feature_path(self, name: str) -> Path:
@@ -270,15 +329,28 @@ class GraphCache:
             raise TransCampError(f"{path}: no cached features for frame {name!r} (run `transcamp prepare`)")
         return path
 
-    def _load_features(self, name: str) -> np.lib.npyio.NpzFile:
-        return np.load(self._checked_feature_path(name))
+    def _features(self, name: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
+        """Arrays ``keys`` of a frame's feature file; a damaged file is computed again."""
+        path = self._checked_feature_path(name)
+        try:
+            return read_features(path, self.settings.features, keys)
+        except DamagedCacheFile as exc:
+            self._rebuild_features(name, exc)
+            return read_features(path, self.settings.features, keys)
+
+    def _rebuild_features(self, name: str, exc: DamagedCacheFile) -> None:
+        discard_damaged(exc)
+        self._kp.pop(name, None)
+        self._sizes.pop(name, None)
+        frame = self._frames[name]
+        write_atomic_npz(self.feature_path(name), private=True, **feature_arrays(self.settings, frame.image, name))
 
     def keypoints(self, name: str) -> Keypoints:
         """Cached keypoints of a frame (kept in a small in-memory LRU)."""
         if name in self._kp:
             self._kp.move_to_end(name)
             return self._kp[name]
-        kp = read_keypoints(self._checked_feature_path(name), self.settings.features)
+        kp = keypoints_of(self._features(name, KEYPOINT_KEYS), self.settings.features)
         self._kp[name] = kp
         while len(self._kp) > self._kp_memo:
             self._kp.popitem(last=False)
@@ -287,15 +359,11 @@ class GraphCache:
     def size(self, name: str) -> tuple[int, int]:
         """``(w, h)`` of a frame's feature image."""
         if name not in self._sizes:
-            with self._load_features(name) as z:
-                self._sizes[name] = tuple(int(v) for v in z["size"])
+            self._sizes[name] = tuple(int(v) for v in self._features(name, ("size",))["size"])
         return self._sizes[name]
 
     def global_descriptors(self, names: Sequence[str]) -> np.ndarray:
-        out = []
-        for n in names:
-            with self._load_features(n) as z:
-                out.append(z["glob"])
+        out = [self._features(n, ("glob",))["glob"] for n in names]
         return np.stack(out) if out else np.zeros((0, GLOBAL_SIZE * GLOBAL_SIZE), np.float32)
 
     # matches --------------------------------------------------------------
@@ -310,10 +378,21 @@ class GraphCache:
         return pair_arrays(self.settings, self.keypoints(a.name), self.keypoints(b.name), a.K, b.K, a.name, b.name)
 
     def _read_pair(self, a: str, b: str) -> tuple[PairMatch, float] | None:
-        return read_match_file(self.pair_path(a, b))
+        """The match file of ``(a, b)`` (canonical order); a damaged one is matched again."""
+        try:
+            return read_match_file(self.pair_path(a, b), (a, b))
+        except DamagedCacheFile as exc:
+            discard_damaged(exc)
+        arrays = self._compute_pair(self._frames[a], self._frames[b])
+        if self.persist:
+            write_atomic_npz(self.pair_path(a, b), private=True, **arrays)
+        return pair_match(arrays), float(arrays["seconds"])
 
     def match(self, a: str, b: str) -> PairMatch | None:
-        """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed."""
+        """Cached match of frames ``a`` and ``b`` seen from ``a``; None when never computed (also
+        where a frame is not one this cache was given)."""
+        if a not in self._keys or b not in self._keys:
+            return None
         if (a, b) not in self._pairs:
             key = canonical(a, b)
             if key not in self._pairs:
@@ -340,8 +419,25 @@ class GraphCache:
         ``callback(kind, key)`` runs after each item is written (``kind`` is "features" or "pair").
         ``workers``: processes (None: ``$TRANSCAMP_WORKERS``, else the usable cores; 1: serial);
         the cache written is the same either way. Returns counts of computed and reused items.
+        ``frames`` are added to the frames this cache answers for (:meth:`add_frames`). A damaged
+        feature file is computed again, also one that a worker process found (then the work
+        left resumes).
         """
+        frames = list(frames)
+        self.add_frames(frames)
+        repaired: set[Path] = set()
+        while True:
+            try:
+                return self._prepare(frames, pairs, progress, callback, workers)
+            except DamagedCacheFile as exc:
+                name = next((f.name for f in frames if self.feature_path(f.name).absolute() == exc.path), None)
+                if name is None or exc.path in repaired:
+                    raise
+                repaired.add(exc.path)
+                self._rebuild_features(name, exc)
 
+    def _prepare(self, frames: list, pairs: Sequence[tuple[str, str]], progress: bool,
+                 callback: Callable[[str, str], None] | None, workers: int | None) -> dict:
         by_name = {f.name: f for f in frames}
         todo_f = [f for f in frames if not self.has_features(f.name)]
         for p in pairs:
@@ -359,7 +455,7 @@ class GraphCache:
                 results = pool.imap(features_task, [(self.settings, str(Path(f.image).absolute()), f.name)
                                                      for f in todo_f])
             for f, arrays in zip(todo_f, results):
-                write_atomic_npz(self.feature_path(f.name), **arrays)
+                write_atomic_npz(self.feature_path(f.name), private=True, **arrays)
                 bar.update()
                 if callback:
                     callback("features", f.name)
@@ -375,7 +471,7 @@ class GraphCache:
             for chunk in chunks:
                 for arrays, (a, b) in zip(chunk, done):
                     if self.persist:
-                        write_atomic_npz(self.pair_path(a, b), **arrays)
+                        write_atomic_npz(self.pair_path(a, b), private=True, **arrays)
                     self._graphs.clear()
                     for key in ((a, b), (b, a)):
                         self._pairs.pop(key, None)
@@ -422,16 +518,17 @@ class GraphCache:
 
     # statistics -----------------------------------------------------------
     def cached_stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
-        """:meth:`stats`, or those of the same frames (names and poses) and
+        """:meth:`stats`, or those of the same frames (names, images and poses) and
         pairs summarised before, when the last :meth:`prepare` computed nothing.
 
         Training and evaluation prepare the same splits again and again, and the statistics read
         every match file back (2-3 ms each: 4-6 s for 2,000 pairs). Match files never change once
-        written, and one that is missing is computed again, which recomputes the statistics.
+        written, and one that is missing is computed again, which recomputes the statistics. A
+        damaged statistics file (its digest disagrees) is summarised again.
         """
         digest = hashlib.sha1()
         for f in frames:
-            digest.update(f.name.encode() + b"\0")
+            digest.update(self.frame_key(f.name).encode() + b"\0")
             for v in (getattr(f, "q", None), getattr(f, "t", None)):
                 digest.update(b"-" if v is None else np.asarray(v, np.float64).tobytes())
         digest.update("\n".join(f"{a}\0{b}" for a, b in pairs).encode())
@@ -439,11 +536,15 @@ class GraphCache:
         computed = self.last_run.get("features_computed", 1) + self.last_run.get("pairs_computed", 1)
         if computed == 0 and path.exists():
             try:
-                return {**json.loads(path.read_text()), "last_run": self.last_run}
-            except ValueError:
-                pass  # (a damaged file: summarised again below)
+                stored = read_checked_json(path)
+                if not isinstance(stored, dict):
+                    raise DamagedCacheFile(path, "not the statistics of a graph")
+                return {**stored, "last_run": self.last_run}
+            except DamagedCacheFile as exc:
+                discard_damaged(exc)
         st = self.stats(frames, pairs)
-        write_atomic_json(path, st)  # (in its own order, which the summary prints keep)
+        private_dir(path.parent)
+        write_checked_json(path, st)  # (in its own order, which the summary prints keep)
         return st
 
     def stats(self, frames: Sequence, pairs: Sequence[tuple[str, str]]) -> dict:
@@ -469,9 +570,9 @@ class GraphCache:
         img_sec, nkp = [], []
         for n in names:
             if self.has_features(n):
-                with self._load_features(n) as z:
-                    img_sec.append(float(z["seconds"]))
-                    nkp.append(len(z["xy"]))
+                z = self._features(n, ("xy", "seconds"))
+                img_sec.append(float(z["seconds"]))
+                nkp.append(len(z["xy"]))
         deg = np.array(list(degree.values()), dtype=np.float64)
         return {
             "settings": self.settings.to_dict(),

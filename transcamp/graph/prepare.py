@@ -114,8 +114,8 @@ def prepare_frames(
     cache.summary = {}
     if summary:
         cache.summary = cache.cached_stats(frames, selected)
-        write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True)
-    write_atomic_json(cache.root / "current.json", {"settings": settings.to_dict()}, sort_keys=True)
+        write_atomic_json(cache.match_dir / "stats.json", cache.summary, sort_keys=True, private=True)
+    write_atomic_json(cache.root / "current.json", {"settings": settings.to_dict()}, sort_keys=True, private=True)
     return cache
 
 

@@ -1,8 +1,9 @@
 """What one feature file or match file holds, computed alike in the parent and in the worker pool.
 
 :class:`transcamp.graph.cache.GraphCache` writes the files; the functions here compute their
-arrays (:func:`transcamp.graph.features.feature_arrays`, :func:`pair_arrays`) and read them (:func:`read_keypoints`,
-:func:`pair_match`, :func:`read_match_file`), and :func:`worker_pool` runs them in forked processes.
+arrays (:func:`transcamp.graph.features.feature_arrays`, :func:`pair_arrays`) and read them back checked
+(:func:`read_features`, :func:`read_keypoints`, :func:`read_match_file`: a damaged file raises
+``io.DamagedCacheFile``), and :func:`worker_pool` runs them in forked processes.
 """
 
 from __future__ import annotations
@@ -19,17 +20,42 @@ from pathlib import Path
 import numpy as np
 
 from transcamp import lazy_torch
-from transcamp.graph.features import Keypoints, feature_arrays
+from transcamp.graph.features import GLOBAL_SIZE, Keypoints, feature_arrays
 from transcamp.graph.matching import PairMatch, match_pair
 from transcamp.graph.settings import GraphSettings
 from transcamp.hardware import ENV_WORKERS, fork_guard, resolve_count
+from transcamp.io import ArraySpec, DamagedCacheFile, read_cache_npz
+
+KEYPOINT_KEYS = ("xy", "desc", "size", "scale", "response")
+MATCH_SPEC: dict[str, ArraySpec] = {
+    "idx": (np.int32, ("M", 2)), "xy_i": (np.float32, ("M", 2)), "xy_j": (np.float32, ("M", 2)),
+    "num_inliers": (np.int64, ()), "num_matches": (np.int64, ()), "score": (np.float64, ()),
+    "rel_init": (np.float32, (None,)), "seconds": (np.float64, ()), "names": ("U", (2,)),
+}
+
+
+def feature_spec(method: str) -> dict[str, ArraySpec]:
+    """The arrays of a feature file of ``method`` (:func:`~transcamp.graph.features.feature_arrays`)."""
+    desc = (np.uint8, ("K", 32)) if method == "orb" else (np.float32, ("K", 128))
+    return {"xy": (np.float32, ("K", 2)), "desc": desc, "size": (np.int64, (2,)), "scale": (np.float64, (2,)),
+            "response": (np.float32, ("K",)), "glob": (np.float32, (GLOBAL_SIZE * GLOBAL_SIZE,)),
+            "seconds": (np.float64, ()), "name": ("U", ())}
+
+
+def read_features(path: str | Path, method: str, keys=KEYPOINT_KEYS) -> dict[str, np.ndarray]:
+    """Arrays ``keys`` of a feature file, checked (``io.DamagedCacheFile`` when it is damaged)."""
+    return read_cache_npz(path, feature_spec(method), keys)
+
+
+def keypoints_of(arrays: dict[str, np.ndarray], method: str) -> Keypoints:
+    """The :class:`Keypoints` of a feature file's arrays (:data:`KEYPOINT_KEYS`)."""
+    return Keypoints(arrays["xy"], arrays["desc"], tuple(int(v) for v in arrays["size"]),
+                     tuple(float(v) for v in arrays["scale"]), method, arrays["response"])
 
 
 def read_keypoints(path: str | Path, method: str) -> Keypoints:
-    """The keypoints stored in a feature file."""
-    with np.load(path) as z:
-        return Keypoints(z["xy"], z["desc"], tuple(int(v) for v in z["size"]), tuple(float(v) for v in z["scale"]),
-                         method, z["response"])
+    """The keypoints stored in a feature file (``io.DamagedCacheFile`` when it is damaged)."""
+    return keypoints_of(read_features(path, method), method)
 
 
 def pair_arrays(settings: GraphSettings, kp_a: Keypoints, kp_b: Keypoints, K_a, K_b, a: str,
@@ -61,8 +87,10 @@ def _match_nbytes(m: PairMatch) -> int:
     return m.idx.nbytes + m.xy_i.nbytes + m.xy_j.nbytes + 256
 
 
-def read_match_file(path: Path) -> tuple[PairMatch, float] | None:
-    """The match and its seconds of a match file, None when there is none.
+def read_match_file(path: Path, names: tuple[str, str] | None = None) -> tuple[PairMatch, float] | None:
+    """The match and its seconds of a match file, None when there is none; ``io.DamagedCacheFile``
+    when it is damaged: unreadable, other arrays than :data:`MATCH_SPEC`, indices below 0, a
+    relative pose of other than 7 numbers, or not the pair ``names`` (canonical order) when given.
 
     Kept in a process-wide memory (least recently used first out, up to :data:`MATCH_MEMO_BYTES`),
     keyed by the file's path, size and modification time: a benchmark trains a dozen runs of one
@@ -78,8 +106,12 @@ def read_match_file(path: Path) -> tuple[PairMatch, float] | None:
     if hit is not None:
         _MATCH_MEMO.move_to_end(key)
         return hit
-    with np.load(path) as z:
-        hit = pair_match(z), float(z["seconds"])
+    z = read_cache_npz(path, MATCH_SPEC)
+    if z["rel_init"].size not in (0, 7) or (z["idx"] < 0).any():
+        raise DamagedCacheFile(path, "its indices or relative pose are not those of a match")
+    if names is not None and tuple(str(n) for n in z["names"]) != tuple(names):
+        raise DamagedCacheFile(path, f"it holds the pair {tuple(str(n) for n in z['names'])}, expected {names}")
+    hit = pair_match(z), float(z["seconds"])
     for arr in (hit[0].idx, hit[0].xy_i, hit[0].xy_j, hit[0].rel_init):
         if arr is not None:
             arr.flags.writeable = False  # (shared by every reader of the file)

@@ -42,7 +42,7 @@ from typing import Callable
 import numpy as np
 
 from ..config import BACKBONE_RUNTIMES, cache_root
-from ..errors import TransCampError
+from ..errors import TransCampError, one_line
 from ..hardware import resolve_count
 from ..io import private_dir, write_atomic_bytes, write_atomic_json
 from ..lazy_torch import torch
@@ -155,7 +155,7 @@ def export_onnx_bytes(backbone) -> bytes:
                                                                      "pooled": {0: "B"}},
                               opset_version=OPSET, dynamo=False, do_constant_folding=True)
     except Exception as exc:  # noqa: BLE001 - reported, the caller falls back to PyTorch
-        raise TransCampError(f"backbone export to ONNX failed: {type(exc).__name__}: {exc}") from exc
+        raise ExportFailed(f"backbone export to ONNX failed: {type(exc).__name__}: {one_line(exc)}") from exc
     return buf.getvalue()
 
 
@@ -223,6 +223,11 @@ def max_difference(run: RuntimeBackbone, backbone) -> float:
     return float(np.abs(run(x) - ref).max())
 
 
+class ExportFailed(TransCampError):
+    """The backbone cannot run exported in a runtime (its export fails, or gives other features):
+    ``backbone.runtime: auto`` then runs it in PyTorch."""
+
+
 def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable,
                           threads: int = 1, folder: str | Path | None = None) -> RuntimeBackbone:
     """The backbone ``name``/``weights`` in ``runtime``, from the export cache in ``folder``.
@@ -244,13 +249,19 @@ def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable
             return RuntimeBackbone(runtime, read_cached(path.with_suffix(".json"), path.stem)[path.name], threads)
         except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
             discard([path, path.with_suffix(".json")], exc)
-    backbone = build()
+    backbone = build()  # (its errors, e.g. a bad weights file, are the user's: never a fallback to PyTorch)
     data = export_onnx_bytes(backbone)
-    run = RuntimeBackbone(runtime, data, threads)
-    diff = max_difference(run, backbone)
+    try:
+        run = RuntimeBackbone(runtime, data, threads)
+        diff = max_difference(run, backbone)
+    except TransCampError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the runtime's own failure: the caller may fall back to PyTorch
+        raise ExportFailed(f"backbone {name} does not run in {runtime}: {type(exc).__name__}: "
+                           f"{one_line(exc)}") from exc
     if not diff <= ATOL:
-        raise TransCampError(f"backbone {name} in {runtime}: features differ from PyTorch's by {diff:.3g} "
-                             f"(> {ATOL:g}); use backbone.runtime=torch")
+        raise ExportFailed(f"backbone {name} in {runtime}: features differ from PyTorch's by {diff:.3g} "
+                           f"(> {ATOL:g}); use backbone.runtime=torch")
     if path is not None:
         try:
             write_cached(path.with_suffix(".json"), path.stem, {path: data}, backbone=name, weights=str(weights),

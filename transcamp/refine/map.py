@@ -9,13 +9,17 @@ components of the matches, and ``triangulate.triangulate_tracks`` turns them int
 Cache layout, inside the graph cache folder (``GraphCache.root``)::
 
     map-<mhash>/                 mhash: the matching settings (as ``matches-<mhash>``)
-        pairs/<pair>.npz         verified matches of training pairs the graph cache lacks (idx, num_inliers)
+        pairs/<pair>.npz         verified matches of training pairs the graph cache lacks (idx, num_inliers,
+                                 names), keyed as the graph cache's match files (names and image digests)
         map-<shash>-<digest>.npz the map of one training set: shash hashes the map settings, digest the
-                                 training frames (names, poses, intrinsics, distortion)
+                                 training frames (names, image digests, poses, intrinsics, distortion)
         map-<shash>-<digest>.json  its statistics
 
-Every file is written atomically; an interrupted build keeps the pairs it matched and resumes
-from them (triangulation itself takes seconds and is redone).
+Every file is written atomically and privately (0600, folders 0700); an interrupted build keeps
+the pairs it matched and resumes from them (triangulation itself takes seconds and is redone).
+A pair file or map that cannot be read back as written (cut short, a zip CRC-32 that disagrees,
+other arrays, observations of views or points it does not have) is deleted with a warning and
+built again; :meth:`SceneMap.load` of a damaged map names it and says to delete it.
 """
 
 from __future__ import annotations
@@ -31,17 +35,33 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from transcamp.digests import image_digest
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache, canonical, select_pairs
 from transcamp.graph.features import Keypoints
 from transcamp.graph.matching import match_pair
-from transcamp.io import write_atomic_json, write_atomic_npz
+from transcamp.io import (
+    DamagedCacheFile,
+    discard_damaged,
+    private_dir,
+    read_cache_npz,
+    write_atomic_json,
+    write_atomic_npz,
+)
 from transcamp.poses import quat_to_matrix
 from transcamp.refine.cameras import distortion_of, require_intrinsics, undistorted
 from transcamp.refine.settings import RefineSettings
 from transcamp.refine.triangulate import connected_tracks, triangulate_tracks
 
 MAP_VERSION = 1
+MAP_ARRAYS = ("K", "R", "t", "sizes", "num_kp", "K_image", "dist", "points", "errors", "obs_view", "obs_kp",
+              "obs_point")
+MAP_SPEC = {"names": ("U", ("V",)), "version": (np.int64, ()), "stats": ("U", ()),
+            "K": (np.float64, ("V", 3, 3)), "R": (np.float64, ("V", 3, 3)), "t": (np.float64, ("V", 3)),
+            "sizes": (np.int64, ("V", 2)), "num_kp": (np.int64, ("V",)), "K_image": (np.float64, ("V", 3, 3)),
+            "dist": (np.float64, ("V", None)), "points": (np.float64, ("P", 3)), "errors": (np.float64, ("P",)),
+            "obs_view": (np.int64, ("O",)), "obs_kp": (np.int64, ("O",)), "obs_point": (np.int64, ("O",))}
+PAIR_SPEC = {"idx": (np.int32, ("M", 2)), "num_inliers": (np.int64, ()), "names": ("U", (2,))}
 
 
 def _sha(obj) -> str:
@@ -60,10 +80,10 @@ def _dist_array(frames: Sequence) -> np.ndarray:
 
 
 def training_digest(frames: Sequence) -> str:
-    """Digest of a training set: names, poses, intrinsics and distortion of every frame."""
+    """Digest of a training set: names, image digests, poses, intrinsics and distortion of every frame."""
     dist = _dist_array(frames)
-    rows = [[f.name, np.round(f.q, 9).tolist(), np.round(f.t, 9).tolist(), np.round(f.K, 6).tolist(),
-             np.round(d, 9).tolist()] for f, d in zip(frames, dist)]
+    rows = [[f.name, image_digest(f.image), np.round(f.q, 9).tolist(), np.round(f.t, 9).tolist(),
+             np.round(f.K, 6).tolist(), np.round(d, 9).tolist()] for f, d in zip(frames, dist)]
     return _sha(sorted(rows))[:16]
 
 
@@ -139,26 +159,31 @@ class SceneMap:
         return self._kps[key]
 
     def save(self, path: Path) -> Path:
-        arrays = {k: getattr(self, k) for k in ("K", "R", "t", "sizes", "num_kp", "K_image", "dist", "points",
-                                                "errors", "obs_view", "obs_kp", "obs_point")}
-        write_atomic_npz(path, names=np.array(self.names), version=np.int64(MAP_VERSION),
+        arrays = {k: getattr(self, k) for k in MAP_ARRAYS}
+        write_atomic_npz(path, private=True, names=np.array(self.names), version=np.int64(MAP_VERSION),
                          stats=np.array(json.dumps(self.stats)), **arrays)
         return path
 
     @classmethod
     def load(cls, path: Path, cache: GraphCache | None = None) -> SceneMap:
+        """The map saved in ``path``; ``io.DamagedCacheFile`` (one line: delete it to rebuild) when it
+        cannot be read as written or its observations name views, points or keypoints it lacks."""
+        z = read_cache_npz(path, MAP_SPEC)
+        if int(z["version"]) != MAP_VERSION:
+            raise DamagedCacheFile(path, f"map version {int(z['version'])}, expected {MAP_VERSION}")
+        views, points, obs_view = len(z["names"]), len(z["points"]), z["obs_view"]
+        if (obs_view.size and (obs_view.min() < 0 or obs_view.max() >= views or z["obs_point"].min() < 0
+                               or z["obs_point"].max() >= points or z["obs_kp"].min() < 0
+                               or (z["obs_kp"] >= z["num_kp"][obs_view]).any())):
+            raise DamagedCacheFile(path, "observations of views, points or keypoints the map does not have")
         try:
-            with np.load(path) as z:
-                if int(z["version"]) != MAP_VERSION:
-                    raise TransCampError(f"{path}: map version {int(z['version'])}, expected {MAP_VERSION}")
-                keys = ("K", "R", "t", "sizes", "num_kp", "K_image", "dist", "points", "errors", "obs_view",
-                        "obs_kp", "obs_point")
-                d = {k: z[k] for k in keys}
-                names = [str(n) for n in z["names"]]
-                stats = json.loads(str(z["stats"]))
-        except (OSError, KeyError, ValueError) as exc:
-            raise TransCampError(f"{path}: unreadable map ({type(exc).__name__}: {exc}); delete it to rebuild") from exc
-        return cls(names=names, stats=stats, path=Path(path), cache=cache, **d)
+            stats = json.loads(str(z["stats"]))
+        except ValueError as exc:
+            raise DamagedCacheFile(path, f"unreadable statistics ({exc})") from exc
+        if not isinstance(stats, dict):
+            raise DamagedCacheFile(path, "unreadable statistics (not a mapping)")
+        return cls(names=[str(n) for n in z["names"]], stats=stats, path=Path(path), cache=cache,
+                   **{k: z[k] for k in MAP_ARRAYS})
 
 
 def map_folder(cache: GraphCache) -> Path:
@@ -190,19 +215,26 @@ def map_pairs(frames: Sequence, neighbours: int, max_angle_deg: float) -> list[t
     return sorted(out)
 
 
-def _pair_file(folder: Path, a: str, b: str) -> Path:
-    return folder / "pairs" / f"{_sha([a, b])[:24]}.npz"
+def _pair_file(cache: GraphCache, folder: Path, a: str, b: str) -> Path:
+    return folder / "pairs" / f"{cache.pair_key(a, b)}.npz"
 
 
 def _pair_idx(cache: GraphCache, folder: Path, a: str, b: str) -> np.ndarray | None:
-    """Cached verified matches ``[M,2]`` of ``(a, b)`` (canonical order): graph cache first, then map pairs."""
+    """Cached verified matches ``[M,2]`` of ``(a, b)`` (canonical order): graph cache first, then map
+    pairs; None when neither has them (a damaged map pair file is deleted: matched again)."""
     m = cache.match(a, b)
     if m is not None:
         return m.idx
-    path = _pair_file(folder, a, b)
-    if path.exists():
-        with np.load(path) as z:
-            return z["idx"]
+    path = _pair_file(cache, folder, a, b)
+    if not path.exists():
+        return None
+    try:
+        z = read_cache_npz(path, PAIR_SPEC)
+        if tuple(str(n) for n in z["names"]) != (a, b) or (z["idx"] < 0).any():
+            raise DamagedCacheFile(path, "not the matches of this pair")
+        return z["idx"]
+    except DamagedCacheFile as exc:
+        discard_damaged(exc)
     return None
 
 
@@ -218,9 +250,16 @@ def build_map(frames: Sequence, cache: GraphCache, settings: RefineSettings | No
         raise TransCampError("refine: no training frames to build a map from")
     require_intrinsics(frames, "training")
     folder = map_folder(cache)
+    private_dir(folder / "pairs")
     target = map_path(cache, settings, frames)
     if target.exists() and not rebuild:
-        return SceneMap.load(target, cache)
+        try:
+            smap = SceneMap.load(target, cache)
+            if smap.names != [f.name for f in frames]:
+                raise DamagedCacheFile(target, "the map of other views")
+            return smap
+        except DamagedCacheFile as exc:
+            discard_damaged(exc)
     t0 = time.perf_counter()
     dist = _dist_array(frames)
     kps = [undistorted(cache.keypoints(f.name), f.K, d if np.any(d) else None) for f, d in zip(frames, dist)]
@@ -231,8 +270,8 @@ def build_map(frames: Sequence, cache: GraphCache, settings: RefineSettings | No
     for a, b in tqdm(todo, desc="map pairs", unit="pair", disable=not progress, leave=False):
         i, j = pos[a], pos[b]
         m = match_pair(kps[i], kps[j], K_i=frames[i].K, K_j=frames[j].K, **{**kw, "two_view": False})
-        write_atomic_npz(_pair_file(folder, a, b), idx=m.idx, num_inliers=np.int64(m.num_inliers),
-                         names=np.array([a, b]))
+        write_atomic_npz(_pair_file(cache, folder, a, b), private=True, idx=m.idx,
+                         num_inliers=np.int64(m.num_inliers), names=np.array([a, b]))
         if callback:
             callback("map-pair", f"{a}|{b}")
     offsets = np.concatenate([[0], np.cumsum([len(k) for k in kps])])
@@ -274,7 +313,7 @@ def build_map(frames: Sequence, cache: GraphCache, settings: RefineSettings | No
     smap.stats = map_statistics(smap, err, tri["parallax"][kept], num_tracks=len(tri["keep"]), pairs=len(pairs),
                                 used_pairs=used_pairs, computed=len(todo), seconds=time.perf_counter() - t0)
     smap.path = smap.save(target)
-    write_atomic_json(target.with_suffix(".json"), smap.stats, sort_keys=True)
+    write_atomic_json(target.with_suffix(".json"), smap.stats, sort_keys=True, private=True)
     return smap
 
 

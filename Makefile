@@ -1,10 +1,11 @@
 # Two entry points: `make demo` runs the whole pipeline on the built-in synthetic scene,
-# `make test` runs the test suite. Both create or refresh the virtual environment first.
+# `make test` runs the test suite (what .ci/run calls). Both create or refresh the virtual
+# environment first. `make test-fast` is the unit tier: no training, no rendered scenes.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint test-slow bench-speed bench-accuracy bench-graph bench-scale gpu-check clean-venv
+.PHONY: demo test test-fast lint test-slow bench-speed bench-accuracy bench-graph bench-scale gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -19,6 +20,17 @@ demo: $(STAMP)
 # are built once (README, "Tests", has the timings)
 test: lint
 	$(PY) -m pytest -q -n auto --dist loadscope
+
+# the unit tier (README, "Tests"): geometry, readers, layers, losses, metrics and files; a module
+# belongs here when it trains nothing and renders no scene
+FAST_TESTS := tests/datasets tests/model tests/graph/test_features.py tests/graph/test_viewgraph.py \
+    tests/refine/test_refine.py tests/refine/test_triangulate.py tests/training/test_ema.py \
+    tests/training/test_sampler.py tests/test_cli_errors.py tests/test_convert.py tests/test_formats.py \
+    tests/test_io.py tests/test_loss.py tests/test_messages.py tests/test_metrics.py tests/test_posefile.py \
+    tests/test_poses.py tests/test_score.py tests/test_structure.py tests/test_windows.py
+
+test-fast: lint
+	$(PY) -m pytest -q -n auto --dist loadscope $(FAST_TESTS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check transcamp tests scripts

@@ -4,7 +4,7 @@ in under 5 minutes, written to one JSON.
 1. the CUDA tests (``pytest -m cuda tests/test_cuda.py``);
 2. 200 mixed-precision (bfloat16) training steps of TransCamP with a fine-tuned backbone
    (``backbone.freeze=partial``) on a small rendered synthetic scene;
-3. ``transcamp bench speed --device cuda`` at N = 8, 16, 32 (the issue's target: 200 frames/s
+3. ``transcamp bench speed --device cuda`` at N = 8, 16, 32 (the project's target: 200 frames/s
    end to end at N = 8 on one H100).
 
 Usage: ``python scripts/gpu_check.py --out gpu_check.json`` (in the repository root, with the

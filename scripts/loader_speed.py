@@ -1,4 +1,4 @@
-"""Fine-tuning time per step with `train.loader_workers` 0 and 1, alternating (docs/usage.md).
+"""Fine-tuning time per step with `train.loader_workers` 0 and 1, alternating (CHANGELOG.md, "Training batches").
 
 Usage: ``python scripts/loader_speed.py WORK_DIR [STEPS]``: renders a small synthetic scene into
 WORK_DIR (once), then trains ``--config synth`` with ``backbone.freeze=partial``,

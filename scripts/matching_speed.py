@@ -1,4 +1,4 @@
-"""Per-image and per-pair costs behind localize's matching (docs/usage.md, "Matching, session 9").
+"""Per-image and per-pair costs behind localize's matching (CHANGELOG.md, 0.1.0, "Faster matching").
 
 Times, on one thread, on the feature files of a prepared graph cache and the images they came from:
 SIFT extraction of one image, the mutual nearest neighbours of ``graph.matching`` against

@@ -1,6 +1,6 @@
 """Measure one training lever on the synthetic scene: train ``synth.yaml`` plus overrides, score it.
 
-Issue 18's protocol (docs/training.md, "Levers on the synthetic scene"): settings are chosen on
+The protocol of docs/training.md, "Levers on the synthetic scene": settings are chosen on
 *validation walks* (``--split val``: ``--val-scene``, the same room and training walks as the
 demo's scene with two further random test walks in place of its test walk), and only the chosen
 default is scored on the demo's held-out test walk (``--split test``: ``--scene``). Every run

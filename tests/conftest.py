@@ -55,7 +55,7 @@ def _session_cache(tmp_path_factory):
 def shared_data() -> Path:
     """Root of the real captures (fox, kitti_seq1, 7scenes_sample, poses_only)."""
     if SHARED_DATA is None:
-        pytest.skip("../shared/data is absent (only CI and developer machines have it)")
+        pytest.skip("../shared/data is absent: scripts/get_data.sh fetches the public captures into it")
     return SHARED_DATA
 
 

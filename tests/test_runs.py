@@ -91,7 +91,7 @@ def test_wrong_structure_and_garbage_are_named(run_dir, tmp_path):
 
 
 def test_training_speed_script_times_each_saving(run_dir, tmp_path, capsys):
-    """``scripts/training_speed.py`` (BENCHMARKS.md, "Session 10") on a trained run."""
+    """``scripts/training_speed.py`` (the per-step savings of CHANGELOG.md, 0.1.0) on a trained run."""
     script = Path(__file__).resolve().parents[1] / "scripts" / "training_speed.py"
     main = runpy.run_path(str(script), run_name="training_speed")["main"]
     main([str(run_dir), "--steps", "3", "--out", str(tmp_path / "speed.json")])

@@ -114,7 +114,7 @@ def keep_freed_memory() -> bool:
     By default glibc maps a buffer above its (adaptive) threshold afresh and trims the heap above
     twice that, so every image's pyramid and every pair's distance matrix costs page faults:
     `transcamp localize` on 51 KITTI frames spent 4.1-6.0 s of system time, 1.8-2.7 s with this
-    (docs/usage.md, "Localize, session 14"). Called once by the CLI: forked workers inherit the
+    (CHANGELOG.md, 0.1.0, "Freed buffers kept for reuse"). Called once by the CLI: forked workers inherit the
     setting, and spawned ones (``bench --jobs``, the demo's PoseNet) read it from the two glibc
     variables, which it sets. False, doing nothing, off glibc or when ``MALLOC_MMAP_THRESHOLD_``
     or ``MALLOC_TRIM_THRESHOLD_`` is already set (the user's choice).

@@ -106,7 +106,7 @@ def test_resnet_local_weights_file_and_errors(tmp_path):
     with pytest.raises(TransCampError, match="does not exist"):
         build_backbone("resnet18", str(tmp_path / "missing.pth"))
     torch.save({"weird": torch.zeros(1)}, tmp_path / "bad.pth")
-    with pytest.raises(TransCampError, match="does not fit"):
+    with pytest.raises(TransCampError, match="do not fit"):
         build_backbone("resnet18", str(tmp_path / "bad.pth"))
     with pytest.raises(TransCampError, match="unknown backbone"):
         build_backbone("vgg")

@@ -14,7 +14,7 @@ the capture's own graph and refine settings, as ``eval --refine`` would run it:
    level without needing a trained run. Timed ``repeats`` times (the map and the query features
    are in memory and on disk, as in ``eval``); ms per frame is wall time / frames.
 
-The target of issue 12: the refine stage adds at most :data:`REFINE_MS_TARGET` ms per frame.
+The refinement's target: the refine stage adds at most :data:`REFINE_MS_TARGET` ms per frame.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ For every window size ``N`` one window of ``N`` synthetic frames (rendered at ``
 
 * ``backbone`` – the frozen CNN on the ``N`` images, in the runtime ``auto`` picks (what every
   variant pays); ``backbone_runtimes`` times it in every installed runtime side by side
-  (``torch_contiguous``: PyTorch as before issue 16, ``torch``: channels_last + inference_mode,
+  (``torch_contiguous``: the first PyTorch path, ``torch``: channels_last + inference_mode,
   ``onnxruntime``, ``openvino``), interleaved in one process, with ``--backbone-threads``;
 * ``graph_construction`` – local features of the ``N`` images, then matching and geometric
   verification of every pair of the window (``N (N - 1) / 2`` pairs, the test-time tiling;
@@ -29,7 +29,7 @@ transcamp.localize``, with and without the PyTorch modules).
 Times are medians over ``--repeats`` runs (after one warm-up for the networks); memory is the peak over the timed
 runs: on CUDA ``torch.cuda.max_memory_allocated``, on CPU the peak resident-set growth sampled
 from ``/proc/self/statm`` (``peak_rss_delta_mb``; ``resource.getrusage`` elsewhere) plus the
-``tracemalloc`` peak of Python/numpy allocations. Targets (from the issue): the network after
+``tracemalloc`` peak of Python/numpy allocations. Targets (the project's): the network after
 the backbone (graph + temporal layers) adds at most 15 % to the backbone's time per frame at
 ``N = 8``; end-to-end localisation reaches 5 frames/s. When a target is missed the JSON gets a
 ``profile`` of one end-to-end window (cProfile, top functions by own time).
@@ -239,7 +239,7 @@ class Pipeline:
 
     def embed(self, n: int, runtime: str | None = None):
         """Pooled features of the first ``n`` images (uint8 on disk -> features) in ``runtime`` (default: auto's)."""
-        if runtime == "torch_contiguous":  # PyTorch as before issue 16: contiguous tensors, no_grad
+        if runtime == "torch_contiguous":  # the first PyTorch path: contiguous tensors, no_grad
             with torch.no_grad(), torch_threads(self.backbone_threads):
                 return self.backbone(self.image_tensors[:n].to(self.device))[0]
         return self.encoders[runtime or self.runtime].encode(self.images[:n]).to(self.device)

@@ -1,9 +1,16 @@
-# The fox capture of ../shared/data (67 phone-video frames, NeRF transforms.json, scene units):
-# every 4th frame is test (indices 3, 7, 11, ...). Run from the project root:
+# The fox capture (instant-ngp's sample: 67 phone-video frames, NeRF transforms.json, scene units):
+# every 4th frame is test (indices 3, 7, 11, ...). scripts/get_data.sh puts it in data/fox; run from
+# the project root:
 #   transcamp train --config fox --out runs/fox
+# The settings for any small capture of your own (README, "Your own capture"):
+#   transcamp train --config fox --set data.format=colmap --set data.root=PATH --out runs/mine
+# The orbit preset (transcamp/configs/presets/orbit.yaml): triangulated anchors, the start alone at
+# prediction. The fox spec (transcamp/bench/captures/fox.yaml) adds MAGSAC at 1 px, chosen on fox alone;
+# `transcamp map` chooses among the presets on a capture's own validation split (docs/mapping.md).
+preset: orbit
 data:
   format: nerf
-  root: ../shared/data/fox
+  root: data/fox
   split_every: 4
 backbone:
   name: efficientnet_lite0

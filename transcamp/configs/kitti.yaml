@@ -1,9 +1,13 @@
-# The KITTI capture of ../shared/data (51 frames of an odometry drive, metres): every 5th frame
-# is test (indices 4, 9, 14, ...). Run from the project root:
+# The kitti_seq1 capture (frames 0-50 of KITTI odometry sequence 06, left grey camera, metres):
+# every 5th frame is test (indices 4, 9, 14, ...). scripts/get_data.sh puts it in data/kitti_seq1;
+# run from the project root:
 #   transcamp train --config kitti --out runs/kitti
+# For another drive: --set data.root=PATH (a folder with poses.txt, calib.txt and image_0/).
+# The drive preset (transcamp/configs/presets/drive.yaml): anchors for the rotation, the centre regressed.
+preset: drive
 data:
   format: kitti
-  root: ../shared/data/kitti_seq1
+  root: data/kitti_seq1
   split_every: 5
 backbone:
   name: efficientnet_lite0

@@ -7,7 +7,9 @@
 # for a 300-frame training set (weight decay, dropout, augmented feature copies). Reversed
 # training windows and anchors (each node starts from its most similar training frames, matched
 # with them two-view, its centre where their rays meet) were chosen on validation walks
-# (docs/training.md, "Levers on the synthetic scene", "Anchors", "Triangulated anchors").
+# (docs/training.md, "Levers on the synthetic scene", "Anchors", "Triangulated anchors"): the `room`
+# preset (transcamp/configs/presets/room.yaml) holds them.
+preset: room
 data:
   format: 7scenes
   root: data/synth
@@ -29,13 +31,6 @@ model:
   mpnn_layers: 1
   graph_layers: 2
   temporal_layers: 1
-  dropout: 0.2        # the paper trains without dropout on far more data; 300 frames overfit
-  anchor: retrieval   # pose parts start at the pose of the most similar training frame ...
-  anchor_geometry: true  # ... turned by the two-view rotation of the pair, with its direction as input
-  anchor_votes: 5     # prediction: the mean over the 5 most similar training frames as anchors
-  anchor_triangulate: 8  # the centre starts where the rays from the 8 most similar training frames meet
-  anchor_ray_sigma_deg: 1.0  # the rays meet robustly to wrong ones (docs/training.md, "Robust ray intersection")
-  correction_scale: 0.0  # prediction: the start alone (docs/training.md, "Shrinking the correction")
 optim:
   name: adamw
   lr_start: 1.0e-3
@@ -48,5 +43,3 @@ train:
   checkpoint_every: 250
   log_every: 50
   threads: 1        # the model is tiny: one CPU thread is faster than several (no sync overhead)
-  reverse_windows: 0.5  # half the training windows run backwards: test walks may pass the other way
-  anchor_exclude: 2   # training anchors leave out the 2 frames either side in the frame's own walk

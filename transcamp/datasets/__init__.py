@@ -92,7 +92,10 @@ def load_dataset(format: str, root, scene: str | None = None, split_every: int |
 
 def load_section(section: dict, skip_unreadable: bool = False) -> Dataset:
     """The dataset of one ``data`` section of a run config (``format, root, scene, split_every,
-    holdout_every, holdout_sequences``)."""
+    holdout_every, holdout_sequences``); a missing root names the key that set it."""
+    if not Path(section["root"]).expanduser().is_dir():
+        raise TransCampError(f"data.root: no folder {Path(section['root']).expanduser().absolute()} (point data.root "
+                             "at the dataset: --set data.root=PATH; scripts/get_data.sh fetches the public captures)")
     return load_dataset(section["format"], section["root"], scene=section.get("scene"),
                         split_every=section.get("split_every"), skip_unreadable=skip_unreadable,
                         holdout_every=section.get("holdout_every"), test_sequences=section.get("test_sequences"),

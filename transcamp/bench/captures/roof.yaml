@@ -1,26 +1,25 @@
 # roof: nerfstudio video walking along a roof's parapet over a town, 302 frames at 480x270 (the
 # transforms.json intrinsics are stated for 1920x1080; the reader scales them to the files).
-# COLMAP poses in scene units (about 0.27 su per frame). Protocol of ../shared/data/README.md:
+# COLMAP poses in scene units (about 0.27 su per frame). Protocol of the benchmark (BENCHMARKS.md):
 # frames sorted by file name, every 8th frame is test (indices 7, 15, ...): 265 train / 37 test.
 name: roof
 format: nerf
 root: roof
 split: {every: 8}
 config: fox
+# the walk preset (transcamp/configs/presets/walk.yaml), no override of its own:
+preset: walk
 # triangulated anchors (docs/model.md, "Anchors"), chosen on this capture's validation split against
-# the plain network (BENCHMARKS.md, "Session 8"); every-k-th test frames sit next to training
+# the plain network (BENCHMARKS.md, "Anchors per capture"); every-k-th test frames sit next to training
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
 # dropout 0.1 in the MPNN, graph and temporal layers: chosen on the validation splits of fox, roof and bird against 0, 0.2
-# and 0.3 (BENCHMARKS.md, "Session 11"; it made kitti_seq1's validation worse: kitti keeps 0)
+# and 0.3 (BENCHMARKS.md, "Dropout"; it made kitti_seq1's validation worse: kitti keeps 0)
 # two-view geometry by the default LO-RANSAC at 1 px, not 2: chosen on the validation split against 2 px and
-# USAC_MAGSAC at 1 px (BENCHMARKS.md, "Session 12")
+# USAC_MAGSAC at 1 px (BENCHMARKS.md, "The two-view estimator")
 # the anchors' rays meet robustly (model.anchor_ray_sigma_deg 1): chosen on the validation splits of fox,
 # roof, bird and the synthetic walks against least squares and 0.5-10 deg; then half the learned correction
 # at prediction (model.correction_scale 0.5), chosen on this capture's validation split, two seeds, against
-# 0 (the start alone) and 1 (scripts/choose_correction.py; BENCHMARKS.md, "Session 13")
-overrides: [model.anchor=retrieval, model.anchor_geometry=true, model.anchor_votes=5, model.anchor_triangulate=8,
-            train.anchor_exclude=0, model.dropout=0.1, graph.threshold=1.0, model.correction_scale=0.5,
-            model.anchor_ray_sigma_deg=1.0]
+# 0 (the start alone) and 1 (scripts/choose_correction.py; BENCHMARKS.md, "The learned correction")
 recall:
   translation: 0.25
   rotation_deg: 5.0

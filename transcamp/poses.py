@@ -1,6 +1,6 @@
 """Pose geometry: the one place for rotations, quaternions and rigid transforms.
 
-Conventions (see DESIGN.md):
+Conventions (docs/design.md):
 
 * A pose is **camera-to-world**: ``x_world = R @ x_cam + t``; ``t`` is the camera centre.
 * Quaternions are **w-first** ``(w, x, y, z)`` everywhere in this package and in files.

@@ -391,7 +391,7 @@ def test_stats_compare_two_view_poses_with_the_dataset(shared_data, tmp_path):
 
 
 def test_matching_speed_script_times_every_stage(synth_scene, tmp_path, capsys):
-    """``scripts/matching_speed.py`` (docs/usage.md, "Matching, session 9") on a small prepared cache."""
+    """``scripts/matching_speed.py`` (CHANGELOG.md, "Faster matching") on a small prepared cache."""
     import runpy
 
     from transcamp.datasets import load_dataset

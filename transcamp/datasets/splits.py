@@ -1,8 +1,8 @@
 """Train/test split protocols.
 
 Official splits come from the readers (7Scenes TrainSplit.txt, Cambridge dataset_*.txt,
-RobotCar LOOP/FULL lists). Sets without one use the every-k-th protocol of
-``../shared/data/README.md``: in each sequence, frames at positions k-1, 2k-1, ... (capture
+RobotCar LOOP/FULL lists). Sets without one use the every-k-th protocol of the
+benchmark captures (docs/design.md, "Splits"): in each sequence, frames at positions k-1, 2k-1, ... (capture
 order) are test, the rest train (fox: k=4, kitti_seq1: k=5). ``split_every`` forces it on any set.
 """
 

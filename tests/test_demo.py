@@ -11,6 +11,7 @@ from transcamp import cli
 from transcamp.demo import run_demo, side_by_side
 from transcamp.errors import TransCampError
 from transcamp.hardware import usable_cores
+from transcamp.view.scene import is_view_page
 
 
 @pytest.fixture(autouse=True)
@@ -25,8 +26,9 @@ def test_fast_demo_outputs_and_resume(tmp_path, capsys):
     assert cli.main(["demo", "--fast", "--out", str(out), "--quiet", "--device", "cpu"]) == 0
     printed = capsys.readouterr().out
     assert "transcamp" in printed and "posenet" in printed and "median translation" in printed
-    for name in ("table.txt", "summary.json", "cdf.png", "trajectory.png", "scene/synth.json"):
+    for name in ("table.txt", "summary.json", "cdf.png", "trajectory.png", "scene/synth.json", "view.html"):
         assert (out / name).is_file(), name
+    assert is_view_page(out / "view.html") and "view.html" in printed
     for variant in ("transcamp", "posenet"):
         assert (out / "runs" / variant / "checkpoint.pt").is_file()
         for name in ("predictions.txt", "metrics.json", "per_frame.csv", "cdf.png", "trajectory.png"):

@@ -52,12 +52,13 @@ from transcamp.refine.runs import config_map
 from transcamp.runs import checkpoint_step
 from transcamp.synth import synthesize
 from transcamp.training.loop import train
+from transcamp.view import write_view
 
 VARIANTS = ("transcamp", "posenet")
 REFINED = "transcamp+refine"  # the transcamp run, evaluated with --refine (shown beside the raw poses)
 BASELINE = "retrieval"        # nearest training image: no training, shown beside the networks
 DEMO_FOLDER = OutputKind("a demo's outputs", folder=True, names=(
-    "scene", "cache", "runs", "eval", "table.txt", "summary.json", "cdf.png", "trajectory.png"))
+    "scene", "cache", "runs", "eval", "table.txt", "summary.json", "cdf.png", "trajectory.png", "view.html"))
 
 SETTINGS = {
     "full": {"scene": {"num_sequences": 4, "frames_per_sequence": 100, "test_sequences": 1},
@@ -255,6 +256,12 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
              units=units, title="synthetic scene, test split: TransCamP (raw and refined) vs PoseNet and retrieval")
     plot_trajectory(out / "trajectory.png", results[VARIANTS[0]].t_gt, {v: r.t for v, r in results.items()},
                     units=units, title="synthetic scene, test trajectory (top-down)")
+    t0 = time.perf_counter()
+    view, notes = write_view(out / "runs" / refined, [results[v].out_dir for v in (REFINED, *VARIANTS[1:], BASELINE)],
+                             out / "view.html")
+    times["view"] = time.perf_counter() - t0
+    for note in notes:
+        print(f"[demo] view.html: {note}", flush=True)
     times["total"] = time.perf_counter() - start
     a, b, r = (summaries[v] for v in (*VARIANTS, BASELINE))
     beats = {"median_translation": a["median_translation_error"] < b["median_translation_error"],
@@ -278,7 +285,7 @@ def run_demo(out: str | Path = "runs/demo", fast: bool = False, device: str = "a
     verdict_r = "beats" if all(beats_retrieval.values()) else "does not beat"
     print(f"[demo] transcamp {verdict} posenet ({beats}) and {verdict_r} retrieval ({beats_retrieval}) on median "
           f"errors; total {times['total']:.1f} s; "
-          f"wrote {out / 'table.txt'}, summary.json, cdf.png, trajectory.png")
+          f"wrote {out / 'table.txt'}, summary.json, cdf.png, trajectory.png, {view.name} (open it in a browser)")
     scale = float(configs["transcamp"]["model"].get("correction_scale", 1.0))
     if scale < 1.0:
         print(f"[demo] transcamp adds {scale:g} x its learned correction to the anchors' geometric start "

@@ -39,25 +39,31 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from transcamp.cliargs import add_correction_arguments, add_refine_arguments, correction_request, refine_request
+from transcamp.cliargs import (
+    RefineRequest,
+    add_correction_arguments,
+    add_refine_arguments,
+    correction_request,
+    refine_request,
+)
 from transcamp.config import data_sections
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError
-from transcamp.hardware import resolve_device
 from transcamp.io import OutputKind, check_output, write_atomic_text
+from transcamp.localizer import Localizer
 from transcamp.metrics import DEFAULT_THRESHOLDS, DEFAULT_THRESHOLDS_SPEC, json_safe, parse_thresholds, score_tables
 from transcamp.plots import plot_cdf, plot_trajectory
 from transcamp.posefile import read_poses, write_poses
 from transcamp.preprocess import PoseNormalizer
 from transcamp.refine import format_report
-from transcamp.refine.runs import check_refine, refine_run_predictions
-from transcamp.runs import RUN_FILES, load_run, run_folder
+from transcamp.runs import RUN_FILES, run_folder
 from transcamp.score import format_summary
+from transcamp.view import write_view
 
 SURVIVAL_SHARE = 0.5
 EVAL_FOLDER = OutputKind("an eval's outputs", folder=True, names=(
     "predictions.txt", "ground_truth.txt", "metrics.json", "per_frame.csv", "cdf.png", "trajectory.png", "graph.png",
-    "predictions_raw.txt", "refine.csv"))
+    "predictions_raw.txt", "refine.csv", "view.html"))
 
 
 @dataclass
@@ -193,15 +199,16 @@ def _pick_window(extras: dict, requested: int | None) -> int | None:
 def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path | None = None, device: str = "auto",
                  cache_dir: str | Path | None = None, thresholds=None, graph_plot: bool = True,
                  graph_window: int | None = None, data_index: int = 0, progress: bool = True,
-                 label: str | None = None, skip: int | None = None, refine: bool | dict = False,
+                 label: str | None = None, skip: int | None = None, refine: RefineRequest | None = None,
                  correction: dict | None = None, force: bool = False) -> EvalResult:
     """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
 
     ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
     Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
-    ``refine``: refine the predictions against the map of the training views (a dict: ``refine``
-    settings overriding the run's). ``correction``: ``{"scale": S, "threshold": T}`` for an
+    The run predicts in PyTorch (``Localizer.from_run(engine="torch")``: the poses of the network
+    as trained). ``refine``: refine the predictions against the map of the training views
+    (``RefineRequest``; True: with the run's settings). ``correction``: ``{"scale": S, "threshold": T}`` for an
     anchored run (:meth:`Run.set_correction`; None keeps the run's). ``force``: write into an
     ``out_dir`` that holds other files (:data:`EVAL_FOLDER`).
     """
@@ -212,21 +219,15 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     folder = run_folder(run_dir, "--run")
     out = check_output(out_dir if out_dir is not None else folder / f"eval-{split}", "--out", EVAL_FOLDER,
                        [folder / n for n in RUN_FILES], force)
-    device = resolve_device(device)
-    run = load_run(run_dir, device)
-    shrink = run.set_correction(**(correction or {}))
+    refine = RefineRequest.of(refine)
+    loc = Localizer.from_run(run_dir, "torch", device, refine, correction, cache_dir, data_index)
+    run, shrink = loc.run, loc.correction
     skip = run.skip if skip is None else int(skip)
     ds, normalizer = load_run_dataset(run, data_index)
     frames = ds.split(split)
-    overrides = refine if isinstance(refine, dict) else None
-    if refine:
-        check_refine(frames, ds.split("train"), overrides, run)
-    q, t, extras = run.predict(frames, device, cache_dir, progress, normalizer, skip=skip)
-    q_raw, t_raw, report = q, t, None
-    if refine:
-        q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], cache_dir=cache_dir,
-                                              data_index=data_index, overrides=overrides, progress=progress,
-                                              train_frames=ds.split("train"))
+    pred = loc.predict(frames, skip=skip, normalizer=normalizer,
+                       train_frames=ds.split("train") if refine is not None else None, progress=progress)
+    q, t, q_raw, t_raw, report, extras = pred.q, pred.t, pred.q_raw, pred.t_raw, pred.report, pred.extras
     out.mkdir(parents=True, exist_ok=True)
     names = [f.name for f in frames]
     units = ds.units
@@ -326,6 +327,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graph-window", type=int, default=None, metavar="K",
                         help="window drawn in graph.png (default: the one with the most edges)")
     parser.add_argument("--no-graph-plot", action="store_true", help="do not write graph.png")
+    parser.add_argument("--no-view", action="store_true",
+                        help="do not write view.html (the interactive 3D page of the map and the poses, docs/view.md)")
     add_refine_arguments(parser, "refine the poses geometrically against a map of the training views (needs "
                                  "intrinsics; see docs/refine.md): predictions.txt refined, predictions_raw.txt raw, "
                                  "refine.csv")
@@ -339,6 +342,10 @@ def run(args: argparse.Namespace) -> int:
                           graph_window=args.graph_window, data_index=args.data, progress=not args.quiet,
                           skip=args.skip, refine=refine_request(args),
                           correction=correction_request(args), force=args.force)
+    if not args.no_view:
+        result.files["view"], notes = write_view(args.run, result.out_dir, result.out_dir / "view.html",
+                                                 cache_dir=args.cache, progress=not args.quiet, force=args.force)
+        result.summary.setdefault("warnings", []).extend(f"view.html: {note}" for note in notes)
     for w in result.summary.get("warnings", []):
         print(f"transcamp eval: warning: {w}", file=sys.stderr)
     print(f"transcamp eval: {args.run} ({result.variant}) on split {args.split}")

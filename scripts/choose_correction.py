@@ -33,6 +33,7 @@ import torch
 
 from transcamp.errors import TransCampError
 from transcamp.evaluate import load_run_dataset
+from transcamp.localizer import Localizer
 from transcamp.metrics import pose_errors
 from transcamp.runs import load_run
 
@@ -60,8 +61,8 @@ def _split(run_dir: str, split: str):
 
 
 def _errors(run, frames, q_gt, t_gt, skip: int | None) -> tuple[np.ndarray, np.ndarray]:
-    q, t, _ = run.predict(frames, progress=False, skip=skip)
-    return pose_errors(q, t, q_gt, t_gt)
+    pred = Localizer(run).predict(frames, skip=skip)
+    return pose_errors(pred.q, pred.t, q_gt, t_gt)
 
 
 def run_errors(run_dir: str, split: str, grid: list[tuple[float, float]], skip: int | None):

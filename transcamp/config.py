@@ -2,14 +2,16 @@
 the model variants and the traits the stages ask of them.
 
 A config is plain data (nested dicts of numbers, strings, booleans and lists): the defaults below,
-updated by a YAML file (a path or a packaged name, ``transcamp/configs/*.yaml``), then by
-``--set section.key=value`` overrides, then validated. Every other module reads its settings from
-the resolved config; none keeps defaults of its own.
+updated by the preset the file names (``preset: orbit``, ``transcamp/configs/presets/*.yaml``), by a
+YAML file (a path or a packaged name, ``transcamp/configs/*.yaml``), then by ``--set section.key=value``
+overrides, then validated. Every other module reads its settings from the resolved config; none keeps
+defaults of its own (``ModelConfig`` takes the model section's from here).
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import os
 import re
 from pathlib import Path
@@ -20,6 +22,7 @@ import yaml
 from transcamp.errors import TransCampError, one_line
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+PRESET_DIR = CONFIG_DIR / "presets"  # named settings that configs and capture specs name (``preset: orbit``)
 
 # The network variants (paper Table 4 and the PoseNet floor) and the retrieval baseline.
 NETWORK_VARIANTS = ("transcamp", "no-mpnn", "graph", "temporal", "posenet")
@@ -79,7 +82,32 @@ DEFAULTS: dict[str, Any] = {
         "n_ref": None,
         "workers": None,            # processes for features and matching in prepare (null: the usable cores)
     },
-    "model": {"variant": "transcamp"},
+    # the network (model.network.ModelConfig takes its defaults from here; MODEL_CHECKS checks each key)
+    "model": {
+        "variant": "transcamp",
+        "hidden_dim": 256,
+        "heads": 4,
+        "mpnn_layers": 2,
+        "graph_layers": 2,
+        "temporal_layers": 2,
+        "attention_scope": "edges",     # edges | global
+        "use_corr": True,               # correspondence statistics in the MPNN messages
+        "use_fmap": False,              # also sample backbone feature maps at keypoints (images)
+        "norm": "layer",                # layer | batch (graph transformer)
+        "ffn_mult": 2,
+        "dropout": 0.0,                 # the paper trains without dropout
+        "edge_head": "edge",            # edge | nodes (forced nodes without graph layers)
+        "input_norm": "none",           # none | l2: image features scaled to length sqrt(C) first
+        "anchor": "none",               # none | retrieval: pose parts start at retrieved training poses
+        "anchor_votes": 1,              # prediction: average over the anchors of the k nearest training frames
+        "anchor_frame": "camera",       # camera | world: the frame of the regressed correction
+        "anchor_geometry": False,       # two-view geometry of each (anchor, node) pair as input
+        "anchor_triangulate": 0,        # >= 2: centre starts where the rays from the k nearest anchors meet
+        "anchor_ray_sigma_deg": 0.0,    # > 0: that meeting point robust to wrong rays (Cauchy scale, degrees)
+        "anchor_translation": "start",  # start | regressed: the centre corrects the start, or is regressed
+        "correction_scale": 1.0,        # anchored prediction: p + s * correction (prediction only)
+        "correction_threshold": 0.0,    # anchored prediction: corrections soft-thresholded by their shift
+    },
     "loss": {
         "alpha": 1.0,
         "alpha_t": 1.0,
@@ -155,6 +183,69 @@ BOOLEAN_KEYS = (("backbone", "train_bn"), ("graph", "unordered"), ("graph", "use
                 ("optim", "nesterov"), ("train", "amp"), ("train", "amp_cpu"))
 
 
+def _integer(value: Any, low: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _number(value: Any, low: float = 0.0, high: float = math.inf, open_high: bool = False) -> bool:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
+    return ok and not (open_high and value == high)
+
+
+def _one_of(*options: str) -> tuple:
+    return (lambda value: value in options), f"one of {', '.join(options)}"
+
+
+def _flag() -> tuple:
+    return (lambda value: isinstance(value, bool)), "true or false"
+
+
+# one check per key of the model section: (test, what a valid value is); ModelConfig applies the same
+MODEL_CHECKS: dict[str, tuple] = {
+    "variant": _one_of(*VARIANTS),
+    "hidden_dim": (lambda v: _integer(v, 2) and v % 2 == 0, "an even integer >= 2"),
+    "heads": (lambda v: _integer(v, 1), "an integer >= 1"),
+    "mpnn_layers": (_integer, "an integer >= 0"),
+    "graph_layers": (_integer, "an integer >= 0"),
+    "temporal_layers": (_integer, "an integer >= 0"),
+    "attention_scope": _one_of("edges", "global"),
+    "use_corr": _flag(),
+    "use_fmap": _flag(),
+    "norm": _one_of("layer", "batch"),
+    "ffn_mult": (lambda v: _integer(v, 1), "an integer >= 1"),
+    "dropout": (lambda v: _number(v, 0.0, 1.0, open_high=True), "a number in [0, 1)"),
+    "edge_head": _one_of("edge", "nodes"),
+    "input_norm": _one_of("none", "l2"),
+    "anchor": _one_of("none", "retrieval"),
+    "anchor_votes": (lambda v: _integer(v, 1), "an integer >= 1"),
+    "anchor_frame": _one_of("camera", "world"),
+    "anchor_geometry": _flag(),
+    "anchor_triangulate": (lambda v: _integer(v) and v != 1, "0 (off) or an integer >= 2 anchors"),
+    "anchor_ray_sigma_deg": (_number, "a number >= 0 (0: plain least squares)"),
+    "anchor_translation": _one_of("start", "regressed"),
+    "correction_scale": (lambda v: _number(v, 0.0, 1.0),
+                         "in [0, 1] (0: the anchors' start alone, 1: the correction as trained)"),
+    "correction_threshold": (_number, ">= 0 (normalised translation units; 0: off)"),
+}
+assert set(MODEL_CHECKS) == set(DEFAULTS["model"])
+# ModelConfig's backbone fields: set in the backbone section, never in the model section
+BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "train_bn", "feature_dim")
+
+
+def check_model_value(key: str, value: Any, name: str | None = None) -> None:
+    """The check of one model key (:data:`MODEL_CHECKS`); the error names ``name`` (default ``model.KEY``)."""
+    name = name or f"model.{key}"
+    if key not in MODEL_CHECKS:
+        if key in BACKBONE_MODEL_KEYS:
+            raise TransCampError(f"{name}: the backbone is set in the backbone section (backbone.name, "
+                                 "backbone.weights, backbone.freeze)")
+        raise TransCampError(f"unknown config key {name!r} (known: {', '.join(sorted(MODEL_CHECKS))})")
+    test, valid = MODEL_CHECKS[key]
+    if not test(value):
+        unknown = f"unknown {key} {value!r}: " if valid.startswith("one of") else ""
+        raise TransCampError(f"{unknown}{name} must be {valid}, got {value!r}")
+
+
 # --------------------------------------------------------------------------- variant traits
 
 
@@ -179,11 +270,8 @@ def check_correction(scale: float, threshold: float, scale_key: str, threshold_k
     """The ranges of ``correction_scale`` and ``correction_threshold``, the error naming the key
     they came from (a config's, or ``eval``/``localize``'s option); ``regressed``: the model
     regresses its centre (``anchor_translation: regressed``), so a threshold has nothing to act on."""
-    if not 0.0 <= scale <= 1.0:
-        raise TransCampError(f"{scale_key} must be in [0, 1] (0: the anchors' start alone, 1: the correction as "
-                             f"trained), got {scale}")
-    if not threshold >= 0.0:
-        raise TransCampError(f"{threshold_key} must be >= 0 (normalised translation units; 0: off), got {threshold}")
+    check_model_value("correction_scale", scale, scale_key)
+    check_model_value("correction_threshold", threshold, threshold_key)
     if regressed and threshold > 0.0:
         raise TransCampError(f"{threshold_key} needs model.anchor_translation: start (it thresholds the size of the "
                              "start's shift; a model that regresses its centre has no start)")
@@ -358,24 +446,56 @@ def apply_override(cfg: dict, text: str) -> dict:
     return cfg
 
 
-def load_config(spec: str | Path | dict | None = None, overrides: list[str] = ()) -> dict:
-    """Defaults <- YAML file (path or packaged name) <- ``--set`` overrides, then validated."""
+def preset_names() -> list[str]:
+    """The packaged presets (``transcamp/configs/presets/*.yaml``)."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def load_preset(name: Any, where: str = "preset") -> dict:
+    """A preset's settings: sections as in a config, without ``data`` (a preset fits any capture)."""
+    path = PRESET_DIR / f"{name}.yaml"
+    if not isinstance(name, str) or not name or "/" in name or not path.is_file():
+        raise TransCampError(f"{where}: unknown preset {name!r} (one of {', '.join(preset_names())})")
+    values = _read_yaml(path)
+    for key in ("data", "preset"):
+        if key in values:
+            raise TransCampError(f"{path}: a preset holds settings for any capture, not {key!r}")
+    return values
+
+
+def load_config(spec: str | Path | dict | None = None, overrides: list[str] = (), preset: str | None = None) -> dict:
+    """Defaults <- preset <- YAML file (path or packaged name) <- ``--set`` overrides, then validated.
+
+    The preset is the file's ``preset: NAME``, replaced by ``preset`` (a capture spec's) and by
+    ``--set preset=NAME``; its settings lie under the file's own, so a file refines its preset.
+    """
     cfg = copy.deepcopy(DEFAULTS)
     where = "config"
     if isinstance(spec, dict):
-        user = spec
+        user = dict(spec)
     elif spec is not None:
         path = find_config(spec)
         where = str(path)
         user = _read_yaml(path)
     else:
         user = {}
+    name, name_where = user.pop("preset", None), f"{where}: preset"
+    if preset is not None:
+        name, name_where = preset, "preset"
+    sets = []
+    for text in overrides:
+        if text.split("=", 1)[0].strip() == "preset":
+            name, name_where = parse_override(text)[1], f"--set {text}"
+        else:
+            sets.append(text)
+    if name is not None:
+        cfg = _merge(cfg, load_preset(name, name_where), f"preset {name}")
     data = user.get("data")
     cfg = _merge(cfg, {k: v for k, v in user.items() if k != "data"}, where)
     if data is not None:
         cfg["data"] = _merge_data(data, where)
     origins = {}
-    for text in overrides:
+    for text in sets:
         cfg = apply_override(cfg, text)
         origins[text.split("=", 1)[0].strip()] = f"--set {text}"
     if isinstance(cfg["data"], list):
@@ -417,8 +537,11 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
                      f"expected a list of sequence names, got {d[key]!r}")
         need(d.get("root") is not None, f"data[{i}].root",
              "the dataset root is required (set it in the config or with --set data.root=PATH)")
-    variant = cfg["model"].get("variant")
-    need(variant in VARIANTS, "model.variant", f"unknown variant {variant!r} (one of {', '.join(VARIANTS)})")
+    for key, value in cfg["model"].items():
+        try:
+            check_model_value(key, value)
+        except TransCampError as exc:
+            raise TransCampError(f"{origins.get(f'model.{key}', where)}: {exc}") from None
     need(cfg["optim"]["name"] in OPTIMIZERS, "optim.name",
          f"unknown optimizer {cfg['optim']['name']!r} (one of {', '.join(OPTIMIZERS)})")
     for key in ("lr_start", "lr_end"):

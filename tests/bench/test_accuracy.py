@@ -222,3 +222,32 @@ def test_holdout_leaves_the_test_frames_out(shared_data):
             assert abs(f.t - train[f.name].t).max() < 1e-9 and f.image == train[f.name].image
         held = val.split("test")
         assert len(held) == len(train) // spec.validation_every
+
+
+def test_the_auto_row_is_maps_choice_on_the_training_split(capture, tmp_path, capsys, monkeypatch):
+    data, cap = capture
+    out = tmp_path / "auto"
+    args = ["bench", "accuracy", "--data", str(data), "--out", str(out), "--captures", cap, "--variants",
+            "transcamp,auto", "--steps", "4", "--jobs", "1", *TINY]
+    assert main(args) == 0
+    entry = json.loads((out / "results.json").read_text())["captures"][cap]
+    assert list(entry["variants"]) == ["transcamp", "auto"] and entry["preset"] == load_spec(cap).preset
+    run = out / cap / "auto-seed0"
+    choice = json.loads((run / "choice.json").read_text())
+    assert entry["variants"]["auto"]["choices"] == [choice["choice"]]
+    assert choice["validation"]["sets"] == [f"data.holdout_every={load_spec(cap).validation_every}"]
+    assert choice["budget"]["full_steps"] == 4 and choice["capture"]["test"] == entry["test_frames"]
+    record = json.loads((run / ("bench-refine.json" if choice["choice"]["refine"] else "bench.json")).read_text())
+    assert record["train_seconds"] == choice["seconds"]["training"] and record["config"] == choice["config"]
+    assert record["config"]["train"]["steps"] == 4 and record["config"]["data"]["holdout_every"] is None
+    md = (out / "results.md").read_text()
+    assert "| auto |" in md and "auto: `transcamp map`'s choice on the training frames' validation split: " in md
+    capsys.readouterr()
+    dispatched = []
+    real_run_all = A.run_all
+    monkeypatch.setattr(A, "run_all", lambda fn, calls, *a, **k: dispatched.extend(calls) or real_run_all(fn, calls,
+                                                                                                      *a, **k))
+    assert main(args) == 0 and dispatched == []
+    assert capsys.readouterr().out.count("reused:") == 2
+    assert main([*args, "--validation"]) == 2
+    assert "--variants auto: not with --validation" in capsys.readouterr().err

@@ -39,10 +39,11 @@ from transcamp.bench.jobs import resolve_jobs, run_all
 from transcamp.bench.records import bench_run, check_run_dir, reused_record
 from transcamp.bench.report import aggregate, write_markdown
 from transcamp.cliargs import default_shared_data
-from transcamp.config import VARIANTS, load_config, needs_graph
+from transcamp.config import VARIANTS, needs_graph
 from transcamp.data import load_parts
 from transcamp.errors import TransCampError
 from transcamp.hardware import machine_report, resolve_device
+from transcamp.mapping import MapRequest
 from transcamp.metrics import DEFAULT_THRESHOLDS, json_safe
 from transcamp.model.build import build_network, model_config
 from transcamp.plots import plot_cdf
@@ -51,7 +52,8 @@ from transcamp.refine.settings import RefineSettings
 
 DEFAULT_CAPTURES = "fox,kitti_seq1"
 REFINE_SUFFIX = "+refine"  # VARIANT+refine: the same run, evaluated with `transcamp eval --refine`
-BENCH_VARIANTS = VARIANTS + tuple(v + REFINE_SUFFIX for v in VARIANTS)
+AUTO = "auto"  # `transcamp map`'s choice on the capture's training split, in place of the spec's preset and overrides
+BENCH_VARIANTS = VARIANTS + tuple(v + REFINE_SUFFIX for v in VARIANTS) + (AUTO,)
 FAILURE_RULE = ("a frame a method does not localize counts as an infinite error (as hloc counts it); every "
                 "variant here gives every frame a pose")
 def _names(text: str, allowed, argument: str) -> list[str]:
@@ -150,7 +152,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variants", default=",".join(VARIANTS),
         help="comma-separated variants (default: every trained variant and retrieval); VARIANT+refine scores the "
-        "same run with `transcamp eval --refine` (e.g. transcamp+refine, retrieval+refine)"
+        "same run with `transcamp eval --refine` (e.g. transcamp+refine, retrieval+refine); auto is `transcamp map`'s "
+        "choice (presets trained on the capture's validation split, the chosen one on its training frames; the "
+        "spec's preset and overrides unused, --steps its full training)"
     )
     parser.add_argument(
         "--steps", type=int, default=None, help="training steps of every variant (default: config's)"
@@ -264,22 +268,31 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
                              "see --data)")
     if args.validation and spec.validation_every is None:
         raise TransCampError(f"--validation: {spec.path} has no validation rule (validation: {{every: K}})")
-    user_sets = [*spec.overrides, *_capture_sets(args.overrides, capture, names)]
-    sets = [*spec.data_sets(data), f"cache.dir={cache}", f"train.device={args.device}"]
-    sets += [f"data.holdout_every={spec.validation_every}"] if args.validation else []
-    sets += [f"train.steps={args.steps}"] if args.steps is not None else []
-    sets += user_sets
+    user_sets = _capture_sets(args.overrides, capture, names)
+    under = [f"cache.dir={cache}", f"train.device={args.device}"]
+    under += [f"data.holdout_every={spec.validation_every}"] if args.validation else []
+    under += [f"train.steps={args.steps}"] if args.steps is not None else []
 
     def config(variant: str, seed: int) -> dict:
-        return load_config(spec.config, sets + [f"model.variant={variant}", f"train.seed={seed}"])
+        return spec.resolve(data, [*user_sets, f"model.variant={variant}", f"train.seed={seed}"], under)
+
+    if AUTO in variants and args.validation:
+        raise TransCampError("--variants auto: not with --validation (transcamp map holds out its own validation "
+                             "frames of the training split)")
+
+    def auto(seed: int) -> MapRequest:
+        return MapRequest(data=spec.data_section(data), base=spec.config, sets=(f"cache.dir={cache}", *user_sets,
+                          f"train.seed={seed}"), steps=args.steps, holdout_every=spec.validation_every,
+                          test_skip=args.test_skip)
 
     planned = []
     for variant in variants:
         base, refine = variant.removesuffix(REFINE_SUFFIX), variant.endswith(REFINE_SUFFIX)
         for seed in seeds[:1] if base == "retrieval" else seeds:
             run_dir = out / capture / (base if base == "retrieval" else f"{base}-seed{seed}")
-            planned.append((variant, seed, config(base, seed), run_dir, refine))
-            if not args.force:  # a clash is reported before the caches are prepared
+            request = auto(seed) if base == AUTO else None
+            planned.append((variant, seed, config("transcamp" if request else base, seed), run_dir, refine, request))
+            if not args.force and request is None:  # a clash is reported before the caches are prepared
                 check_run_dir(planned[-1][2], run_dir, refine)
 
     print(f"[bench accuracy] {capture}", flush=True)
@@ -305,7 +318,8 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
         "test_frames": len(part.test),
         "recall_threshold": {"key": th.key, "translation": th.translation, "rotation_deg": th.rotation_deg},
         "recall_note": spec.recall_note,
-        "overrides": user_sets,
+        "preset": spec.preset,
+        "overrides": [*spec.overrides, *user_sets],
         "prepare_seconds": prepare_seconds,
         "budget": _budget(config("transcamp", seeds[0]), args.test_skip),
         "variants": {},
@@ -313,7 +327,7 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
     plan = CapturePlan(entry, part.units, len(part.test), th.key, [t.key for t in levels])
     del parts
     plan.runs = [(variant, seed, (cfg, run_dir, thresholds, args.device, args.force, progress, args.test_skip,
-                                  refine)) for variant, seed, cfg, run_dir, refine in planned]
+                                  refine, request)) for variant, seed, cfg, run_dir, refine, request in planned]
     return plan
 
 
@@ -353,7 +367,7 @@ def run_plans(plans: dict[str, CapturePlan], jobs: int, threads: int) -> dict[st
     """Train and score every planned run, ``jobs`` at a time (:mod:`transcamp.bench.jobs`); the
     ``+refine`` runs once the others have ended, since they score runs trained by those."""
     planned = [(capture, *run) for refine in (False, True) for capture, plan in plans.items()
-               for run in plan.runs if run[2][-1] is refine]
+               for run in plan.runs if run[2][7] is refine]
     records: dict[str, dict] = {c: {} for c in plans}
     order = []
     for capture, variant, seed, call in planned:  # runs already done are read here, with no worker started
@@ -381,7 +395,7 @@ def run_plans(plans: dict[str, CapturePlan], jobs: int, threads: int) -> dict[st
         _report_run(where, *result, plans[capture].units)
 
     results = run_all(bench_run, [call for *_, call in order], jobs, threads, started, finished,
-                      phases=[int(call[-1]) for *_, call in order])
+                      phases=[int(call[7]) for *_, call in order])
     for (capture, variant, seed, _), (record, _) in zip(order, results):
         records[capture][(variant, seed)] = record
     return records

@@ -9,7 +9,8 @@ A spec names::
     scene: null                   # for formats with scenes
     split: {every: 4}             # or: official | {test_sequences: [seq-03, ...]}
     config: fox                   # base training config (packaged name or path)
-    overrides: []                 # --set KEY=VALUE for this capture
+    preset: orbit                 # the settings preset (transcamp/configs/presets), replacing the config's
+    overrides: []                 # --set KEY=VALUE for this capture, over the preset
     recall: {translation: 0.25, rotation_deg: 5.0, note: "..."}   # the table's own recall level
     units_per_metre: null         # scene units: scale of the field's metric levels (default below)
     validation: {every: 4}        # the holdout of training frames of --validation
@@ -29,11 +30,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from transcamp.config import load_config, load_preset
 from transcamp.errors import TransCampError, one_line
 from transcamp.metrics import Threshold
 
 SPEC_DIR = Path(__file__).resolve().parent / "captures"
-SPEC_KEYS = {"name", "format", "root", "scene", "split", "config", "overrides", "recall", "units_per_metre",
+SPEC_KEYS = {"name", "format", "root", "scene", "split", "config", "preset", "overrides", "recall", "units_per_metre",
              "validation"}
 REQUIRED = ("name", "format", "root", "split", "config", "recall")
 # (metres, degrees): the recall levels of ACE, DSAC* and hloc on 7-Scenes and Cambridge
@@ -55,22 +57,32 @@ class CaptureSpec:
     recall: Threshold
     recall_note: str
     scene: str | None = None
+    preset: str | None = None
     overrides: tuple[str, ...] = ()
     units_per_metre: float | None = None
     validation_every: int | None = None
     path: Path | None = field(default=None, compare=False)
 
+    def data_section(self, data: Path) -> dict:
+        """The data section of this capture under ``data`` (format, root, scene, split)."""
+        root = Path(self.root) if Path(self.root).is_absolute() else Path(data) / self.root
+        section = {"format": self.format, "root": str(root), "scene": self.scene,
+                   "split_every": self.split if isinstance(self.split, int) else None}
+        if isinstance(self.split, tuple):
+            section["test_sequences"] = list(self.split)
+        return section
+
     def data_sets(self, data: Path) -> list[str]:
         """``--set`` overrides of the data section for this capture under ``data``."""
-        root = Path(self.root) if Path(self.root).is_absolute() else Path(data) / self.root
-        sets = [f"data.format={self.format}", f"data.root={root}", f"data.scene={self.scene or 'null'}"]
-        if isinstance(self.split, int):
-            sets.append(f"data.split_every={self.split}")
-        else:
-            sets.append("data.split_every=null")
-        if isinstance(self.split, tuple):
-            sets.append(f"data.test_sequences=[{', '.join(self.split)}]")
-        return sets
+        def text(value) -> str:
+            return "null" if value is None else f"[{', '.join(value)}]" if isinstance(value, list) else str(value)
+
+        return [f"data.{key}={text(value)}" for key, value in self.data_section(data).items()]
+
+    def resolve(self, data: Path, sets: list[str] = (), under: list[str] = ()) -> dict:
+        """The capture's config under ``data``: its base config and preset, ``under`` (settings its
+        overrides win over), its overrides, then ``sets``."""
+        return load_config(self.config, [*self.data_sets(data), *under, *self.overrides, *sets], preset=self.preset)
 
     def protocol(self) -> str:
         if isinstance(self.split, int):
@@ -153,6 +165,8 @@ def load_spec(text: str | Path) -> CaptureSpec:
     overrides = raw.get("overrides") or []
     if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
         raise TransCampError(f"{path}: overrides: expected a list of KEY=VALUE strings")
+    if raw.get("preset") is not None:
+        load_preset(raw["preset"], f"{path}: preset")
     scale = raw.get("units_per_metre")
     if scale is not None and (not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0):
         raise TransCampError(f"{path}: units_per_metre: expected a positive number, got {scale!r}")
@@ -160,7 +174,7 @@ def load_spec(text: str | Path) -> CaptureSpec:
     return CaptureSpec(
         name=raw["name"], format=raw["format"], root=raw["root"], split=rule, config=raw["config"],
         recall=threshold, recall_note=str(recall.get("note", "")), scene=raw.get("scene"),
-        overrides=tuple(overrides), units_per_metre=None if scale is None else float(scale),
+        preset=raw.get("preset"), overrides=tuple(overrides), units_per_metre=None if scale is None else float(scale),
         validation_every=None if validation is None else _every(validation, "validation", str(path)), path=path)
 
 

@@ -33,11 +33,12 @@ IGNORED_SECTIONS = ("refine",)  # settings that do not change what training comp
 PREDICTION_KEYS = (("model", "correction_scale"), ("model", "correction_threshold"))
 
 
-def _plain(cfg: dict) -> dict:
+def _plain(cfg: dict, prediction: bool = False) -> dict:
+    """``cfg`` without the keys a comparison leaves out (``prediction``: the prediction-only ones are kept)."""
     cfg = json.loads(json.dumps(cfg, sort_keys=True, default=str))
-    for section, key in IGNORED_KEYS + PREDICTION_KEYS:
+    for section, key in IGNORED_KEYS + (() if prediction else PREDICTION_KEYS):
         cfg.get(section, {}).pop(key, None)
-    for section in IGNORED_SECTIONS:
+    for section in () if prediction else IGNORED_SECTIONS:
         cfg.pop(section, None)
     return cfg
 
@@ -66,8 +67,14 @@ def _differences(a, b, prefix: str = "") -> list[str]:
     return [] if a == b else [f"{prefix[:-1]} ({a!r} vs {b!r})"]
 
 
+def config_differences(stored: dict, cfg: dict, prediction: bool = False) -> list[str]:
+    """The dotted keys (with both values) where two configs differ in what training computes, leaving out
+    where and how fast it runs; ``prediction``: the prediction-only settings too (refine, the correction)."""
+    return _differences(_plain(stored, prediction), _plain(cfg, prediction))
+
+
 def _check_same(stored: dict, cfg: dict, run_dir: Path) -> None:
-    diff = _differences(_plain(stored), _plain(cfg))
+    diff = config_differences(stored, cfg)
     if diff:
         raise TransCampError(
             f"{run_dir} holds a run of another configuration ({'; '.join(diff[:3])}): "
@@ -103,13 +110,18 @@ def _reusable(stored: dict, cfg: dict, thresholds, test_skip: int | None, refine
 
 
 def reused_record(cfg: dict, run_dir: Path, thresholds, device: str, force: bool, progress: bool,
-                  test_skip: int | None = None, refine: bool = False) -> dict | None:
+                  test_skip: int | None = None, refine: bool = False, auto=None) -> dict | None:
     """:func:`bench_run`'s record when it would reuse the run as it is (same arguments), else None;
     raises as it would when ``run_dir`` holds a run of another config. Nothing is reused under
     ``force``: a ``+refine`` record is then decided by :func:`bench_run`, after the trained run it
     scores has been retrained (which deletes that record) or left alone."""
     if force:
         return None
+    if auto is not None:
+        chosen = auto.chosen(run_dir)
+        if chosen is None:
+            return None
+        cfg, refine = chosen
     stored = _stored(cfg, run_dir, refine)
     return stored if stored is not None and _reusable(stored, cfg, thresholds, test_skip, refine) else None
 
@@ -123,14 +135,29 @@ def bench_run(
     progress: bool,
     test_skip: int | None = None,
     refine: bool = False,
+    auto=None,
 ) -> tuple[dict, bool]:
     """Train (or resume) and evaluate one run; returns its record and whether it was reused.
 
     ``test_skip``: the skip of the test windows (``transcamp eval --skip``); None: the run's own.
     ``refine``: evaluate with ``transcamp eval --refine`` (record ``bench-refine.json``, outputs in
     ``eval-test-refine``); the trained run is the same as without.
+    ``auto``: a `transcamp map` request (``mapping.MapRequest``; ``cfg`` unused): the run is the map it
+    makes in ``run_dir``, trained and evaluated as its choice says (with or without refinement); its
+    training time is the map's, candidates included.
     """
 
+    if auto is not None:
+        stored = reused_record(cfg, run_dir, thresholds, device, force, progress, test_skip, refine, auto)
+        if stored is not None:
+            return stored, True
+        if force and run_dir.exists():
+            shutil.rmtree(run_dir)
+        cfg, refine, seconds, choice = auto.localizer(run_dir, device, progress)
+        record, _ = bench_run(cfg, run_dir, thresholds, device, False, progress, test_skip, refine)
+        record.update(train_seconds=seconds, choice=choice)
+        write_atomic_json(run_dir / ("bench-refine.json" if refine else "bench.json"), json_safe(record), indent=1)
+        return record, False
     marker = run_dir / ("bench-refine.json" if refine else "bench.json")
     if force and run_dir.exists() and not refine:
         shutil.rmtree(run_dir)

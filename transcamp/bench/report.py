@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -43,6 +44,8 @@ def aggregate(records: list[dict], recall_key: str, level_keys: list[str] = ()) 
         out["refined_share"] = float(np.mean([r["refine"]["refined_share"] for r in records]))
         out["refine_ms_per_frame"] = float(np.mean([r["refine"]["ms_per_frame"] for r in records]))
         out["refine_paths"] = {p: sum(r["refine"]["paths"][p] for r in records) for p in records[0]["refine"]["paths"]}
+    if records[0].get("choice"):
+        out["choices"] = [r["choice"] for r in records]
     graph = records[0]["summary"].get("graph") or {}
     out["edges_in"], out["edges_surviving"] = graph.get("edges_in"), graph.get("edges_surviving")
     return out
@@ -85,7 +88,15 @@ def capture_table(cap: dict) -> str:
     return "\n".join(lines)
 
 
-def _every(n: int, what: str) -> str:
+def choice_text(choice: dict) -> str:
+    """``transcamp map``'s choice in a few words (``orbit, correction scale 0, refine {"threshold": 2.0}``)."""
+    scale = "" if choice["correction_scale"] is None else f", correction scale {choice['correction_scale']:g}"
+    refine = f"refine {json.dumps(choice['refine_settings'])}" if choice["refine"] else "no refinement"
+    return f"{choice['preset']}{scale}, {refine}"
+
+
+def every_nth(n: int, what: str) -> str:
+    """``every 4th training frame`` (``consecutive training frames`` for 1)."""
     if n == 1:
         return f"consecutive {what}s"
     suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
@@ -93,11 +104,11 @@ def _every(n: int, what: str) -> str:
 
 
 def _budget_text(b: dict) -> str:
-    test = _every(b["test_skip"] or b["skip"], "test frame")
+    test = every_nth(b["test_skip"] or b["skip"], "test frame")
     test += "" if b["test_skip"] else " (the run's skip, as transcamp eval)"
     return (
         f"{b['steps']} steps of {b['batch']} windows of {b['window']} frames taking "
-        f"{_every(b['skip'], 'training frame')}; test windows of {b['window']} frames taking {test}; "
+        f"{every_nth(b['skip'], 'training frame')}; test windows of {b['window']} frames taking {test}; "
         f"{b['optimizer']}, lr {b['lr_start']:g} → {b['lr_end']:g} geometric, weight decay {b['weight_decay']:g}; "
         f"backbone {b['backbone']} ({b['backbone_weights']}, frozen, short side {b['short_side']})"
     )
@@ -137,8 +148,13 @@ def write_markdown(path: Path, results: dict) -> Path:
             f"Caches (embeddings + view graphs): {cap['prepare_seconds']:.0f} s.",
             "",
         ]
+        if cap.get("preset"):
+            lines += [f"Preset: `{cap['preset']}` (transcamp/configs/presets/{cap['preset']}.yaml).", ""]
         if cap.get("overrides"):
             lines += ["Overrides: " + " ".join(f"`{o}`" for o in cap["overrides"]), ""]
-        lines += [capture_table(cap), "", f"![{name} CDF]({Path(cap['cdf']).name})", ""]
+        lines += [capture_table(cap), ""]
+        lines += [f"{variant}: `transcamp map`'s choice on the training frames' validation split: " + "; ".join(
+            choice_text(c) for c in v["choices"]) + ".\n" for variant, v in cap["variants"].items() if v.get("choices")]
+        lines += [f"![{name} CDF]({Path(cap['cdf']).name})", ""]
     path.write_text("\n".join(lines))
     return path

@@ -2,6 +2,10 @@
 # (mean pixel subtracted), SGD without dropout, learning rate annealed geometrically 1e-3 -> 1e-5.
 # Window length and skip are not given in the paper; 8 frames, every 3rd (0.8 s at 30 Hz) is ours.
 # Usage: transcamp train --config 7scenes --set data.root=PATH/7scenes --set data.scene=chess
+# Where it differs from the best found here (none of it measured on 7-Scenes): no anchors (best: the
+# room preset, --set preset=room, chosen on the synthetic room's walks), the Huber loss (best: loss.rho=l1)
+# and edges that start at the identity (best: graph.two_view=true; both chosen on fox and kitti_seq1).
+# `transcamp map` chooses among the presets on a scene's own validation sequence (docs/mapping.md).
 data:
   format: 7scenes
   root: data/7scenes

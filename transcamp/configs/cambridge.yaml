@@ -1,6 +1,10 @@
 # Cambridge Landmarks, the paper's settings (ResNet features of 341x256 images, SGD, lr 1e-3 -> 1e-5
 # geometric). The official frames are already subsampled (about 2 Hz), so windows take every frame.
 # Usage: transcamp train --config cambridge --set data.root=PATH/Cambridge --set data.scene=KingsCollege
+# Where it differs from the best found here (none of it measured on Cambridge): no anchors (best: the
+# room or orbit preset, chosen on the synthetic room and on phone videos), the Huber loss (best:
+# loss.rho=l1) and edges that start at the identity (best: graph.two_view=true; both chosen on fox and
+# kitti_seq1). `transcamp map` chooses among the presets on a scene's own validation sequence (docs/mapping.md).
 data:
   format: cambridge
   root: data/cambridge

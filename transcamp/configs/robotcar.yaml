@@ -1,6 +1,9 @@
 # Oxford RobotCar (LOOP or FULL, as MapNet defines them), the paper's settings (ResNet features,
 # SGD, lr 1e-3 -> 1e-5 geometric). Stereo-centre frames at 16 Hz: windows of 8 take every 5th frame.
 # Usage: transcamp train --config robotcar --set data.root=PATH/robotcar --set data.scene=loop
+# Where it differs from the best found here (none of it measured on RobotCar): no anchors (best: the
+# drive preset, --set preset=drive, chosen on kitti_seq1), the Huber loss (best: loss.rho=l1) and edges
+# that start at the identity (best: graph.two_view=true; both chosen on fox and kitti_seq1).
 data:
   format: robotcar
   root: data/robotcar

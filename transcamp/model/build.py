@@ -9,21 +9,18 @@ from __future__ import annotations
 
 import torch
 
-from transcamp.config import trains_backbone
+from transcamp.config import check_model_value, trains_backbone
 from transcamp.errors import TransCampError
 from transcamp.model.network import ModelConfig, build_model
 from transcamp.model.retrieval import RetrievalLocalizer
 
-_BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "train_bn", "feature_dim")
-
 
 def model_config(cfg: dict) -> dict:
-    """The ``model`` section minus ``variant`` (the kwargs of ``model.build_model``)."""
+    """The ``model`` section minus ``variant`` (the kwargs of ``model.build_model``); its keys are
+    checked one by one (``config.check_model_value``: a backbone key there names the backbone section)."""
     mc = {k: v for k, v in cfg["model"].items() if k != "variant"}
-    clash = [k for k in _BACKBONE_MODEL_KEYS if k in mc]
-    if clash:
-        raise TransCampError(f"config: model.{clash[0]}: the backbone is set in the backbone section "
-                             "(backbone.name, backbone.weights, backbone.freeze)")
+    for key, value in mc.items():
+        check_model_value(key, value)
     return mc
 
 

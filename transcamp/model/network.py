@@ -27,7 +27,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import NETWORK_VARIANTS, check_correction, uses_anchors
+from ..config import (
+    DEFAULTS,
+    FREEZE_MODES,
+    MODEL_CHECKS,
+    NETWORK_VARIANTS,
+    check_correction,
+    check_model_value,
+    uses_anchors,
+)
 from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
@@ -39,82 +47,73 @@ from .temporal import TemporalEncoder
 VARIANTS = NETWORK_VARIANTS
 
 
+_M = DEFAULTS["model"]
+_B = DEFAULTS["backbone"]
+
+
 @dataclass
 class ModelConfig:
-    """Model hyper-parameters (saved in checkpoints with :meth:`to_dict`)."""
+    """Model hyper-parameters (saved in checkpoints with :meth:`to_dict`): the config's model section,
+    whose defaults and per-key checks live in ``config.DEFAULTS["model"]`` and ``config.MODEL_CHECKS``,
+    and the backbone, from the backbone section (``feature_dim`` 0: the backbone's pooled size)."""
 
-    variant: str = "transcamp"
-    backbone: str = "efficientnet_lite0"   # or resnet18/34/50, or "none" (features only)
-    backbone_weights: str = "imagenet"     # "imagenet" | "random" | path
-    freeze: str = "all"                    # "all" | "partial" | "none"
-    train_bn: bool = False                 # fine-tuning: BatchNorm statistics update (default: ImageNet's kept)
-    feature_dim: int = 0                   # 0: the backbone's pooled dim (required if backbone=none)
-    hidden_dim: int = 256
-    heads: int = 4
-    mpnn_layers: int = 2
-    graph_layers: int = 2
-    temporal_layers: int = 2
-    attention_scope: str = "edges"         # "edges" | "global"
-    use_corr: bool = True                  # correspondence statistics in the MPNN messages
-    use_fmap: bool = False                 # also sample backbone feature maps at keypoints (images)
-    norm: str = "layer"                    # "layer" | "batch" (graph transformer)
-    ffn_mult: int = 2
-    dropout: float = 0.0                   # the paper trains without dropout
-    edge_head: str = "edge"                # "edge" | "nodes" (forced "nodes" without graph layers)
-    input_norm: str = "none"               # "none" | "l2": image features scaled to length sqrt(C) first
-    anchor: str = "none"                   # "none" | "retrieval": pose parts start at retrieved training poses
-    anchor_votes: int = 1                  # prediction: average over the anchors of the k nearest training frames
-    anchor_frame: str = "camera"           # "camera" | "world": the frame of the regressed correction
-    anchor_geometry: bool = False          # two-view geometry of each (anchor, node) pair as input
-    anchor_triangulate: int = 0            # >= 2: centre starts where the rays from the k nearest anchors meet
-    anchor_ray_sigma_deg: float = 0.0      # > 0: that meeting point robust to wrong rays (Cauchy scale, degrees)
-    anchor_translation: str = "start"      # "start" | "regressed": the centre corrects the start, or is regressed
-    correction_scale: float = 1.0          # anchored prediction: p ⊕ s·Δ, the learned correction shrunk by s
-    correction_threshold: float = 0.0      # anchored prediction: Δ soft-thresholded by the size of its shift
+    variant: str = _M["variant"]
+    backbone: str = _B["name"]             # or resnet18/34/50, or "none" (features only)
+    backbone_weights: str = _B["weights"]  # "imagenet" | "random" | path
+    freeze: str = _B["freeze"]             # "all" | "partial" | "none"
+    train_bn: bool = _B["train_bn"]        # fine-tuning: BatchNorm statistics update (default: ImageNet's kept)
+    feature_dim: int = 0                   # required with backbone "none": the size of the precomputed features
+    hidden_dim: int = _M["hidden_dim"]
+    heads: int = _M["heads"]
+    mpnn_layers: int = _M["mpnn_layers"]
+    graph_layers: int = _M["graph_layers"]
+    temporal_layers: int = _M["temporal_layers"]
+    attention_scope: str = _M["attention_scope"]
+    use_corr: bool = _M["use_corr"]
+    use_fmap: bool = _M["use_fmap"]
+    norm: str = _M["norm"]
+    ffn_mult: int = _M["ffn_mult"]
+    dropout: float = _M["dropout"]
+    edge_head: str = _M["edge_head"]
+    input_norm: str = _M["input_norm"]
+    anchor: str = _M["anchor"]
+    anchor_votes: int = _M["anchor_votes"]
+    anchor_frame: str = _M["anchor_frame"]
+    anchor_geometry: bool = _M["anchor_geometry"]
+    anchor_triangulate: int = _M["anchor_triangulate"]
+    anchor_ray_sigma_deg: float = _M["anchor_ray_sigma_deg"]
+    anchor_translation: str = _M["anchor_translation"]
+    correction_scale: float = _M["correction_scale"]
+    correction_threshold: float = _M["correction_threshold"]
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value, default = getattr(self, f.name), f.default
-            kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[type(default)]
-            ok = isinstance(value, bool) if isinstance(default, bool) else (
-                isinstance(value, type(default)) or (isinstance(default, float) and isinstance(value, int))
-            ) and not isinstance(value, bool)
-            if not ok:
-                raise TransCampError(f"model.{f.name}: expected {kind}, got {value!r}")
+            if f.name in MODEL_CHECKS:
+                check_model_value(f.name, getattr(self, f.name))
         if self.variant not in VARIANTS:
             raise TransCampError(f"unknown model variant {self.variant!r}: "
                                  f"choose one of {', '.join(VARIANTS)}")
-        if self.input_norm not in ("none", "l2"):
-            raise TransCampError(f"unknown input_norm {self.input_norm!r}: use none or l2")
-        if self.anchor not in ("none", "retrieval"):
-            raise TransCampError(f"unknown anchor {self.anchor!r}: use none or retrieval")
+        for key in ("backbone", "backbone_weights"):
+            if not isinstance(getattr(self, key), str):
+                raise TransCampError(f"model.{key}: expected a string, got {getattr(self, key)!r}")
+        if self.freeze not in FREEZE_MODES:
+            raise TransCampError(f"backbone.freeze must be one of {', '.join(FREEZE_MODES)}, got {self.freeze!r}")
+        if not isinstance(self.train_bn, bool):
+            raise TransCampError(f"backbone.train_bn must be true or false, got {self.train_bn!r}")
+        if not isinstance(self.feature_dim, int) or isinstance(self.feature_dim, bool) or self.feature_dim < 0:
+            raise TransCampError(f"model.feature_dim: expected an integer >= 0, got {self.feature_dim!r}")
         if uses_anchors(self.anchor, self.variant) and self.backbone != "none":
             raise TransCampError("model.anchor needs cached features (backbone.freeze: all): the anchor bank "
                                  "holds the training frames' cached descriptors; set model.anchor=none")
-        if self.anchor_frame not in ("world", "camera"):
-            raise TransCampError(f"unknown anchor_frame {self.anchor_frame!r}: use world or camera")
         if self.anchor_geometry and self.anchor == "none":
             raise TransCampError("model.anchor_geometry needs model.anchor: retrieval")
-        if self.anchor_votes < 1:
-            raise TransCampError(f"model.anchor_votes must be >= 1, got {self.anchor_votes}")
-        if self.anchor_triangulate < 0 or self.anchor_triangulate == 1:
-            raise TransCampError(f"model.anchor_triangulate must be 0 (off) or >= 2 anchors, got "
-                                 f"{self.anchor_triangulate}")
         check_correction(self.correction_scale, self.correction_threshold, "model.correction_scale",
                          "model.correction_threshold", regressed=self.anchor_translation == "regressed")
-        if not self.anchor_ray_sigma_deg >= 0.0:
-            raise TransCampError(f"model.anchor_ray_sigma_deg must be >= 0 (0: plain least squares), got "
-                                 f"{self.anchor_ray_sigma_deg}")
-        if self.anchor_translation not in ("start", "regressed"):
-            raise TransCampError(f"unknown anchor_translation {self.anchor_translation!r}: use start or regressed")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
-        if self.attention_scope not in ("edges", "global"):
-            raise TransCampError(f"unknown attention scope {self.attention_scope!r}: use edges or global")
-        if self.hidden_dim % self.heads or self.hidden_dim % 2:
-            raise TransCampError(f"hidden_dim {self.hidden_dim} must be even and divisible by "
-                                 f"heads {self.heads}")
+        if self.hidden_dim % self.heads:
+            raise TransCampError(f"hidden_dim {self.hidden_dim} must be divisible by heads {self.heads}")
         if self.backbone == "none" and self.feature_dim <= 0:
             raise TransCampError("backbone 'none' needs feature_dim > 0 (the size of the precomputed "
                                  "features)")

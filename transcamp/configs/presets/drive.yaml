@@ -5,6 +5,8 @@
 # correction is off at prediction. Chosen on kitti_seq1's validation split, two seeds (BENCHMARKS.md,
 # "kitti_seq1: the rotation from the anchors, the centre regressed"); dropout stays 0 (0.1 made kitti_seq1's
 # validation worse, BENCHMARKS.md, "Dropout").
+graph:
+  two_view: true   # the anchors' pairs need their two-view rotations (without, the anchor's own)
 model:
   anchor: retrieval
   anchor_geometry: true

@@ -3,6 +3,7 @@
 # unordered windows (each frame with its most similar frames, graph.unordered).
 graph:
   unordered: true
+  two_view: true   # edges start at their two-view poses (chosen on fox and kitti_seq1's validation splits)
 model:
   anchor: none
   anchor_geometry: false

@@ -7,6 +7,8 @@
 # overfit) and half the training windows run backwards (test walks may pass the other way). Chosen on the
 # synthetic scene's validation walks (docs/training.md, "Levers on the synthetic scene": "Anchors",
 # "Triangulated anchors", "Robust ray intersection", "Shrinking the correction"); not measured on 7-Scenes.
+graph:
+  two_view: true   # the anchors' pairs need their two-view poses (without, the start is the anchor's pose)
 model:
   anchor: retrieval
   anchor_geometry: true

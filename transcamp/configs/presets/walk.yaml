@@ -4,6 +4,7 @@
 # (BENCHMARKS.md, "The two-view estimator", "The learned correction and the meeting of the rays").
 graph:
   threshold: 1.0
+  two_view: true   # the anchors' pairs need their two-view poses (without, the start is the anchor's pose)
 model:
   anchor: retrieval
   anchor_geometry: true

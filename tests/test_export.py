@@ -22,6 +22,7 @@ from transcamp.export import (
     load_exported,
     reference_outputs,
 )
+from transcamp.localizer import Localizer
 from transcamp.runs import load_run
 
 
@@ -39,7 +40,8 @@ def _real_batch(run_dir: Path):
     run = load_run(run_dir)
     ds, norm = load_run_dataset(run)
     frames = ds.split("test")
-    q, t, extras = run.predict(frames, "cpu", progress=False)
+    pred = Localizer(run).predict(frames)
+    q, t, extras = pred.q, pred.t, pred.extras
     windows = extras["windows"][:2]
     emb = embed(frames, run.cache_dir(), run.config["backbone"], "cpu", progress=False)[0]
     graph = run.graph_cache(frames, progress=False)

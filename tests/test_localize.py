@@ -16,6 +16,7 @@ from transcamp.evaluate import load_run_dataset
 from transcamp.graph.features import feature_arrays
 from transcamp.graph.prepare import graph_settings
 from transcamp.localize import decode_video, early_features, list_images, localize, read_no_edges
+from transcamp.localizer import Localizer
 from transcamp.posefile import read_poses
 from transcamp.runs import load_run
 
@@ -156,7 +157,7 @@ def test_eval_and_localize_take_another_correction_without_training(tmp_path_fac
     run = load_run(run_dir)
     run.model.correction_scale = 1.0
     frames = load_run_dataset(run)[0].split("test")
-    q, t, _ = run.predict(frames, progress=False, skip=1)
+    t = Localizer(run).predict(frames, skip=1).t
     assert np.allclose(full.t, t, atol=1e-6) and not np.array_equal(full.t, start.t)
     assert json.loads((tmp_path / "full" / "metrics.json").read_text())["correction"] == {
         "correction_scale": 1.0, "correction_threshold": 0.0}

@@ -15,6 +15,7 @@ from transcamp.data import load_parts
 from transcamp.embeddings import FeatureStore, cache_key, compute_embeddings, frame_keys
 from transcamp.errors import TransCampError
 from transcamp.localize import localize
+from transcamp.localizer import Localizer
 from transcamp.model.build import build_network, model_config
 from transcamp.predict import predict_frames
 from transcamp.runs import Run, load_run
@@ -85,7 +86,8 @@ def test_load_run_round_trip(synth_scene, tmp_path):
     for k, v in result.model.state_dict().items():
         assert torch.equal(v, run.model.state_dict()[k])
     p = load_parts(cfg, cache_root(cfg), "cpu", progress=False)[0]
-    q, t, _ = run.predict(p.test, progress=False)
+    pred = Localizer(run).predict(p.test)
+    q, t = pred.q, pred.t
     from transcamp.metrics import pose_errors
 
     te, re = pose_errors(q, t, np.stack([f.q for f in p.test]), np.stack([f.t for f in p.test]))
@@ -102,7 +104,8 @@ def test_retrieval_run_returns_training_poses(synth_scene, tmp_path):
     train(cfg, tmp_path / "ret", progress=False)
     run = load_run(tmp_path / "ret")
     p = load_parts(cfg, cache_root(cfg), "cpu", progress=False, need_graph=False)[0]
-    q, t, extras = run.predict(p.train, progress=False)
+    pred = Localizer(run).predict(p.train)
+    t, extras = pred.t, pred.extras
     assert np.allclose(t, np.stack([f.t for f in p.train]), atol=1e-5)
     assert (extras["retrieved"] == np.arange(len(p.train))).all()
 

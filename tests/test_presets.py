@@ -202,8 +202,8 @@ def test_unknown_and_backbone_keys_in_the_model_section(tmp_path):
 
 
 def test_anchored_presets_match_their_anchors_two_view(synth_scene, tmp_path):
-    """An anchor's two-view pose exists only where the graph cache computes it (``graph.two_view``): without
-    it every pair reads as unmatched geometry and the start is the anchor's own pose, silently."""
+    """``graph.two_view`` gives the windows' edges their two-view poses (anchor pairs get theirs whatever it
+    says: ``anchors._match_pairs``); the anchored presets set it, as their validation figures had it."""
     from transcamp.datasets import load_dataset
     from transcamp.graph.prepare import prepare_graph_cache
 

@@ -90,7 +90,7 @@ def test_import_graph_is_acyclic():
 # the exceptions: modules that import no torch themselves (`transcamp localize` predicts from a
 # run's ONNX export without it, transcamp.exported) load the PyTorch modules they need only where
 # the PyTorch path runs (docs/usage.md, `localize`, "Network")
-DEFERRED = {"transcamp.localize": {"transcamp.export"},
+DEFERRED = {"transcamp.localizer": {"transcamp.export"},
             "transcamp.embeddings": {"transcamp.model.backbones"},
             "transcamp.model.runtime": {"transcamp.model.backbones"},
             "transcamp.refine.pipeline": {"transcamp.model.retrieval"},

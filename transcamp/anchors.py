@@ -138,7 +138,10 @@ def _match_pairs(nodes: Sequence, anchor_frames: Sequence, index: np.ndarray, ca
 
     ``sources``: graph cache folders that may hold some of the frames' features already, each with
     its ``(name there, name here)`` pairs (:meth:`GraphCache.adopt_features`); ``persist=False``:
-    write no match files (a cache thrown away afterwards)."""
+    write no match files (a cache thrown away afterwards). The pairs always get their two-view
+    poses, whatever ``graph.two_view`` says of the windows' edges: the geometry is those poses, and
+    without them every anchor's start silently fell back to its raw pose."""
+    graph_cfg = {**graph_cfg, "two_view": True}
     used = sorted({int(j) for j in index.flatten()})
     frames = {f.name: f for f in [anchor_frames[j] for j in used] + list(nodes)}
     pairs = _candidate_pairs(anchor_frames, nodes, index)

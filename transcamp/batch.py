@@ -4,11 +4,13 @@ A batch is a dict of B windows padded to N nodes (``docs/architecture.md``): the
 arrays of ``graph.viewgraph.collate``, node features (cached embeddings) or images (a fine-tuned
 backbone), the frame order, and in training the targets ``q_gt`` / ``t_gt``. It is assembled in
 numpy (:func:`assemble_arrays`, what an exported network in ONNX Runtime reads) and handed to a
-PyTorch model as tensors (:func:`to_tensors`).
+PyTorch model as tensors (:func:`to_tensors`). Prediction holds it as a :class:`WindowBatch`
+(:func:`window_batch`) and an engine answers it with :class:`NodeOutputs` (``predict.Engine``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 import numpy as np
@@ -79,6 +81,60 @@ def make_batch(frames: Sequence, windows: Sequence[Sequence[int]], graph_cache, 
     norms = [normalizer] * len(windows) if targets else None
     batch = assemble_arrays(window_frames, graphs, node_features, norms)
     return batch if arrays else to_tensors(batch)
+
+
+@dataclass
+class WindowBatch:
+    """The numpy arrays of ``B`` windows padded to ``N`` nodes, what every engine predicts from.
+
+    The view graph (``graph.viewgraph.collate``), node ``features [B,N,C]`` (cached embeddings) or
+    ``images [B,N,3,H,W]`` (a model with its own backbone), the frame ``order [B,N]``, and for a
+    model that matches its anchors ``anchor_index [B,N,k]`` with their ``anchor_geom [B,N,k,8]``.
+    """
+
+    node_mask: np.ndarray
+    adj: np.ndarray
+    edge_mask: np.ndarray
+    corr: np.ndarray
+    corr_mask: np.ndarray
+    rel_init: np.ndarray
+    num_inliers: np.ndarray
+    order: np.ndarray
+    features: np.ndarray | None = None
+    images: np.ndarray | None = None
+    anchor_index: np.ndarray | None = None
+    anchor_geom: np.ndarray | None = None
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The batch as the dict a model reads (absent inputs left out)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+
+@dataclass
+class NodeOutputs:
+    """An engine's answer to a :class:`WindowBatch`: ``q [B,N,4]``, ``t [B,N,3]`` in world units
+    when ``world`` (else normalised by the run's ``PoseNormalizer``), the final ``attention
+    [B,N,N]`` where the network has one, and per-node extras (the retrieval baseline's
+    ``retrieved`` training image and its ``similarity``)."""
+
+    q: np.ndarray
+    t: np.ndarray
+    world: bool
+    attention: np.ndarray | None = None
+    per_node: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def window_batch(frames: Sequence, windows: Sequence[Sequence[int]], graph_cache, node_features: Sequence,
+                 anchors: tuple | None = None) -> WindowBatch:
+    """The :class:`WindowBatch` of ``windows`` (lists of indices into ``frames``): as
+    :func:`make_batch` without targets, plus each node's anchors from ``anchors``
+    (``anchors.query_anchors``: ``(index [M,k], geometry [M,k,8])`` over ``frames``)."""
+    arrays = make_batch(frames, windows, graph_cache, node_features, arrays=True)
+    if anchors is not None:
+        shape = arrays["node_mask"].shape
+        arrays["anchor_index"] = pad_nodes([anchors[0][w] for w in windows], shape)
+        arrays["anchor_geom"] = pad_nodes([anchors[1][w] for w in windows], shape, NO_GEOMETRY)
+    return WindowBatch(**arrays)
 
 
 def to_tensors(batch: dict) -> dict:

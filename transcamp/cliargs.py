@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from transcamp.config import DEFAULTS, parse_override
@@ -38,10 +39,25 @@ def add_refine_arguments(parser, help_text: str) -> None:
                              "repeatable), e.g. --refine-set views=8 --refine-set window=false")
 
 
-def refine_request(args) -> bool | dict:
-    """What ``--refine`` / ``--refine-set`` ask for: False, True, or the overriding settings."""
+@dataclass(frozen=True)
+class RefineRequest:
+    """Refine the predictions against the run's map, with ``settings`` overriding the run's
+    ``refine`` section (``--refine-set``; empty: the run's own). No request is ``None``."""
+
+    settings: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, value: RefineRequest | bool | None) -> RefineRequest | None:
+        """A request from what a library caller passes: a request, True (the run's settings), or False / None."""
+        if value is None or value is False:
+            return None
+        return cls() if value is True else value
+
+
+def refine_request(args) -> RefineRequest | None:
+    """What ``--refine`` / ``--refine-set`` ask for (None: no refinement)."""
     if not args.refine_set:
-        return bool(args.refine)
+        return RefineRequest() if args.refine else None
     known = DEFAULTS["refine"]
     out = {}
     for text in args.refine_set:
@@ -49,7 +65,7 @@ def refine_request(args) -> bool | dict:
         if len(parts) != 1 or parts[0] not in known:
             raise TransCampError(f"--refine-set {text!r}: unknown refine setting (known: {', '.join(sorted(known))})")
         out[parts[0]] = value
-    return out
+    return RefineRequest(out)
 
 
 def add_correction_arguments(parser) -> None:

@@ -264,14 +264,15 @@ def _encode_mixed(encoder: BackboneEncoder, images: list[np.ndarray]) -> np.ndar
 
 
 def embed(frames: Sequence, cache_root: str | Path, backbone_cfg: dict, device, copies: int = 0, seed: int = 0,
-          progress: bool = True, as_numpy: bool = False):
+          progress: bool = True, as_numpy: bool = False, encoder: BackboneEncoder | None = None):
     """Cached frozen-backbone features of ``frames`` with a run's ``backbone`` settings
-    (``[1+copies,M,C]``), in the per-dataset cache folder under ``cache_root``."""
+    (``[1+copies,M,C]``), in the per-dataset cache folder under ``cache_root``; ``encoder``: a
+    loaded backbone of those settings to encode the missing ones with (else one is loaded)."""
     feats = compute_embeddings(frames, dataset_cache_dir(cache_root, frames), backbone_cfg["name"],
                                backbone_cfg["weights"], backbone_cfg["short_side"], copies=copies, seed=seed,
                                batch_size=int(backbone_cfg["batch_size"]), device=device, progress=progress,
-                               runtime=backbone_cfg.get("runtime"), threads=backbone_cfg.get("threads"),
-                               crop=augment_crop(backbone_cfg), as_numpy=as_numpy)
+                               encoder=encoder, runtime=backbone_cfg.get("runtime"),
+                               threads=backbone_cfg.get("threads"), crop=augment_crop(backbone_cfg), as_numpy=as_numpy)
     return feats if copies else feats[None]
 
 

@@ -1,8 +1,8 @@
 """A run's graph network from its cached ONNX export, in ONNX Runtime: prediction without torch.
 
 ``import torch`` costs 2-4 CPU-seconds on a small machine, a fifth of a ``transcamp localize`` of
-51 KITTI frames. On the CPU, localize therefore predicts through here where it can
-(:func:`load_exported_run`): the backbone runs from its own export (``model.runtime``), the view
+51 KITTI frames. On the CPU, the localizer (``localizer.Localizer``) therefore predicts through here where it can
+(:func:`read_exported_run`): the backbone runs from its own export (``model.runtime``), the view
 graph and the batches are numpy (``batch.assemble_arrays``), and the graph network runs from the
 run's export (``export.ExportedNetwork``: the translation normaliser folded in), so the command
 never imports torch.
@@ -24,7 +24,7 @@ sidecar. Whatever fails the check (a missing sidecar, another key, other bytes) 
 line, deleted and exported again: a damaged cache never changes a pose. The folder is private
 and the files 0600 (``io.private_dir``).
 
-Localize runs the network in PyTorch instead (:func:`why_not`) on a GPU, for a fine-tuned
+The localizer runs the network in PyTorch instead (:func:`why_not`, asked once) on a GPU, for a fine-tuned
 backbone, for the retrieval baseline, with ``--refine`` or a ``--correction-*`` option, when the
 backbone runtime is not ONNX Runtime, or when onnxruntime is not installed.
 ``TRANSCAMP_RUNTIME=torch`` keeps everything in PyTorch.
@@ -40,9 +40,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from transcamp.batch import NodeOutputs, WindowBatch
 from transcamp.config import cache_root, fine_tunes
 from transcamp.errors import TransCampError
-from transcamp.hardware import surely_cpu
+from transcamp.hardware import resolve_device, surely_cpu
 from transcamp.model.runtime import (
     StaleCache,
     cache_folder,
@@ -119,6 +120,12 @@ def read_run_config(run_dir: str | Path) -> dict | None:
     return cfg if isinstance(cfg, dict) else None
 
 
+def prediction_device(device: str = "auto") -> str:
+    """``--device`` as the engine choice needs it: ``cpu`` where it surely is the CPU (told
+    without torch), else the device torch resolves it to."""
+    return "cpu" if surely_cpu(device) else str(resolve_device(device))
+
+
 def why_not(cfg: dict, device: str = "auto", refine: bool = False, correction: dict | None = None) -> str | None:
     """Why a run with config ``cfg`` cannot predict from its ONNX export here; None when it can."""
     model, backbone = cfg.get("model"), cfg.get("backbone")
@@ -145,16 +152,19 @@ def why_not(cfg: dict, device: str = "auto", refine: bool = False, correction: d
 
 
 class ExportedLocalizer:
-    """The run's exported network as a localizer of ``predict.predict_frames`` (numpy in and out).
+    """The run's exported network in ONNX Runtime: the engine (``predict.Engine``) of a run that
+    predicts without torch.
 
-    Returns ``q [B,N,4]``, ``t_world [B,N,3]`` (world units: the export holds the normaliser) and
+    Answers ``q [B,N,4]``, ``t [B,N,3]`` in world units (the export holds the normaliser) and
     ``attention [B,N,N]``. For a network that matches its anchors it also answers what
     ``anchors.query_anchors`` asks of a model: ``anchor_geometry``, ``anchor_feat`` (the bank),
-    ``anchors_per_node()`` and ``nearest_anchors()``.
+    ``anchors_per_node()`` and ``nearest_anchors()`` in numpy (``takes_arrays``: the attribute
+    ``query_anchors`` reads to tell it from a PyTorch model).
     """
 
+    name = "onnxruntime"
+    needs_images = False
     takes_arrays = True
-    training = False
 
     def __init__(self, path: str | Path, threads: int = 1):
         """The export cached at ``path``, once it passes its check (else :class:`StaleCache`)."""
@@ -183,12 +193,6 @@ class ExportedLocalizer:
                 raise TransCampError(f"{bank_path(self.path)}: {self.anchor_feat.shape[0]} anchors, the export "
                                      f"has {self.meta['anchors']['bank']}")
 
-    def eval(self) -> ExportedLocalizer:
-        return self
-
-    def train(self, mode: bool = True) -> ExportedLocalizer:
-        return self
-
     def anchors_per_node(self) -> int:
         return int(self.meta["anchors"]["per_node"])
 
@@ -200,12 +204,17 @@ class ExportedLocalizer:
         sim = unit(np.asarray(x, np.float32)) @ unit(self.anchor_feat).T
         return np.argsort(-sim, axis=-1, kind="stable")[..., :min(k, self.anchor_feat.shape[0])]
 
-    def __call__(self, batch: dict) -> dict:
+    @property
+    def anchor_model(self) -> ExportedLocalizer:
+        return self
+
+    def predict(self, batch: WindowBatch) -> NodeOutputs:
+        arrays = batch.arrays()
         feed = {}
         for name in self.inputs:
-            if name not in batch:
+            if name not in arrays:
                 raise TransCampError(f"{self.path}: the batch has no {name!r} input")
-            x = batch[name]
+            x = arrays[name]
             kc = int(self.meta.get("corr_per_edge", 0))
             if name in ("corr", "corr_mask") and x.shape[3] < kc:  # graphs of isolated nodes carry 1 slot
                 x = np.concatenate([x, np.zeros(x.shape[:3] + (kc - x.shape[3],) + x.shape[4:], x.dtype)], 3)
@@ -216,17 +225,22 @@ class ExportedLocalizer:
             raise TransCampError(f"{self.path}: ONNX Runtime cannot run the exported network on this batch "
                                  f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
                                  "TRANSCAMP_RUNTIME=torch runs it in PyTorch") from exc
-        return {"q": q, "t_world": t, "attention": attention}
+        return NodeOutputs(q, t, True, attention)
 
 
 def load_exported_run(run_dir: Path, device: str = "auto", refine: bool = False,
                       correction: dict | None = None) -> Run | None:
-    """The run in ``run_dir`` (a ``runs.Run``) whose model is its cached export, or None: no export
-    cached yet, one that fails its check (deleted, with a warning), a cache folder of another user,
-    or one of :func:`why_not`'s reasons (the caller then loads the run in PyTorch and exports it)."""
+    """:func:`read_exported_run` where :func:`why_not` has no reason against it, else None."""
     cfg = read_run_config(run_dir)
     if cfg is None or why_not(cfg, device, refine, correction) is not None:
         return None
+    return read_exported_run(run_dir, cfg)
+
+
+def read_exported_run(run_dir: Path, cfg: dict) -> Run | None:
+    """The run in ``run_dir`` (a ``runs.Run``, config ``cfg``) whose model is its cached export, or
+    None: no export cached yet, one that fails its check (deleted, with a warning), a cache folder
+    of another user (the caller then loads the run in PyTorch and exports it)."""
     try:
         path = network_path(run_dir)
         normalizer = PoseNormalizer.from_dict(json.loads((Path(run_dir) / "normalizer.json").read_text()))

@@ -321,6 +321,11 @@ def _truncated(data: np.ndarray) -> str | None:
     return None
 
 
+def data_truncation(data: bytes) -> str | None:
+    """:func:`truncation` of encoded image bytes held in memory (an upload)."""
+    return _truncated(np.frombuffer(data, dtype=np.uint8)) if data else None
+
+
 def truncation(path: str | Path) -> str | None:
     """Why the JPEG or PNG file ``path`` is cut short, or None; reads only its first and last bytes."""
     with open(path, "rb") as fh:

@@ -13,14 +13,16 @@ images by backbone descriptor and matches the pairs inside those windows. Featur
 embeddings are computed with the run's graph settings into a temporary cache, where the matches
 are only held in memory (``--cache DIR`` keeps the cache, match files included, for a rerun).
 The images' local features start in a thread before anything heavy loads (:func:`early_features`).
-On the CPU the run's network is exported to ONNX at its first localize and predicts from there in
-ONNX Runtime, so that later runs never import torch (``transcamp.exported``, which says when the
-network stays in PyTorch).
+The prediction itself is ``localizer.Localizer``'s: on the CPU the run's network is exported to
+ONNX at its first localize and predicts from there in ONNX Runtime, so that later runs never
+import torch (``transcamp.exported``, which says when the network stays in PyTorch;
+``--engine`` chooses).
 
 Output: a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, the training data's units)
-with a ``#`` header naming the run, the input and the mode. A frame whose window gave it no
-verified match still gets a pose (the network regresses it from its image alone) and is flagged
-by a line ``# no-edges: NAME`` after the header, one per such frame (``grep '^# no-edges:'``).
+with a ``#`` header naming the run, its engine (``pytorch`` or ``onnxruntime``), the input and
+the mode. A frame whose window gave it no verified match still gets a pose (the network
+regresses it from its image alone) and is flagged by a line ``# no-edges: NAME`` after the
+header, one per such frame (``grep '^# no-edges:'``).
 
 ``--refine`` (docs/refine.md) refines the poses against a map of the run's training views, with
 the camera of ``--intrinsics`` or, without it, the training views' own camera for images of their
@@ -31,6 +33,7 @@ network's, and ``OUT_refine.csv`` the per-frame refine report.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -40,23 +43,24 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from transcamp.cliargs import add_correction_arguments, add_refine_arguments, correction_request, refine_request
+from transcamp.cliargs import (
+    RefineRequest,
+    add_correction_arguments,
+    add_refine_arguments,
+    correction_request,
+    refine_request,
+)
 from transcamp.config import needs_graph
-from transcamp.datasets import Frame
-from transcamp.embeddings import embed
 from transcamp.errors import TransCampError
-from transcamp.exported import load_exported_run, network_path, read_run_config, why_not
-from transcamp.graph.cache import prefetch_features, window_pairs
+from transcamp.exported import read_run_config
 from transcamp.graph.features import FeatureSettings, FeatureThread
-from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
-from transcamp.hardware import resolve_device
+from transcamp.graph.prepare import graph_settings
 from transcamp.io import OutputKind, check_output, files_of
+from transcamp.localizer import ENGINES, Localizer, check_intrinsics, frame_name, query_frames, training_camera
 from transcamp.posefile import POSES_FILE, write_poses
-from transcamp.predict import inference_windows, predict_frames
 from transcamp.refine import format_report
 from transcamp.refine.pipeline import REPORT_COLUMNS
-from transcamp.refine.runs import check_refine, refine_run_predictions
-from transcamp.runs import RUN_FILES, load_run, run_folder
+from transcamp.runs import RUN_FILES, run_folder
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
@@ -80,6 +84,7 @@ class LocalizeResult:
     q_raw: np.ndarray | None = None
     t_raw: np.ndarray | None = None
     windows: list | None = None     # the windows predicted (indices into names)
+    engine: str = ""                # what predicted them (predict.Engine.name)
 
 
 def is_video(path: Path) -> bool:
@@ -190,15 +195,7 @@ def read_intrinsics(path: Path | None) -> np.ndarray | None:
         K = np.loadtxt(path, dtype=np.float64)
     except (OSError, ValueError) as exc:
         raise TransCampError(f"--intrinsics {path}: cannot read a 3x3 matrix ({exc})") from exc
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise TransCampError(f"--intrinsics {path}: expected a 3x3 matrix of finite numbers, got shape {K.shape}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise TransCampError(f"--intrinsics {path}: the focal lengths fx = {K[0, 0]:g}, fy = {K[1, 1]:g} must be "
-                             "positive (pixels)")
-    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
-        raise TransCampError(f"--intrinsics {path}: expected a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
-                             f"got rows 2-3 {K[1].tolist()} {K[2].tolist()}")
-    return K
+    return check_intrinsics(K, f"--intrinsics {path}")
 
 
 def check_intrinsics_sizes(K: np.ndarray | None, paths: Sequence[Path], option: Path | str | None) -> None:
@@ -226,87 +223,10 @@ def check_intrinsics_sizes(K: np.ndarray | None, paths: Sequence[Path], option: 
                              "images: is K for another image size?")
 
 
-def network_run(checkpoint: str | Path, device: str, refine, correction: dict | None):
-    """``(run, device)``: the run predicting from its cached ONNX export, without torch
-    (``exported.load_exported_run``), where it can; else the run loaded in PyTorch on the
-    resolved device, exported for later where it could use an export (:func:`export_for_later`)."""
-    run_dir = run_folder(checkpoint, "--checkpoint")
-    run = load_exported_run(run_dir, device, bool(refine), correction)
-    if run is not None:
-        return run, "cpu"
-    device = resolve_device(device)
-    try:
-        key = network_path(run_dir)  # (before loading: the export is kept only under the files it was made of)
-    except OSError:
-        key = None  # (load_run says what is missing)
-    run = load_run(checkpoint, device, option="--checkpoint")
-    return export_for_later(run, key, str(device), refine, correction), device
-
-
-def export_for_later(run, key: Path | None, device: str, refine, correction: dict | None):
-    """After loading ``run`` in PyTorch: where it could predict from an ONNX export but none is
-    cached, write one (once per run; a warning where that fails) and predict from it, so that
-    this and every later localize of the run give the same poses. Else ``run`` itself. ``key``:
-    the export's path, from the run's files as they were before the run was loaded."""
-    if why_not(run.config, device, bool(refine), correction) is not None:
-        return run
-    cached = load_exported_run(run.run_dir, device, bool(refine), correction)  # (where auto was not surely the CPU)
-    if cached is not None:
-        return cached
-    from transcamp.export import cache_network  # (torch: loaded with the run already)
-
-    try:
-        path = cache_network(run, key)
-    except Exception as exc:  # noqa: BLE001 - the export only saves time: any failure keeps PyTorch
-        print(f"transcamp localize: warning: the network stays in PyTorch: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
-        return run
-    print(f"transcamp localize: exported the network to {path}; later localizes of this run skip PyTorch",
-          file=sys.stderr)
-    return load_exported_run(run.run_dir, device, bool(refine), correction) or run
-
-
-def frame_name(path: Path, root: Path) -> str:
-    """A query image's name: its path relative to the input folder."""
-    return path.relative_to(root).as_posix()
-
-
-def query_frames(paths: Sequence[Path], root: Path, sequential: bool, K: np.ndarray | None = None,
-                 distortion: np.ndarray | None = None) -> list:
-    """Frames of the query images (identity placeholder poses), in the given order."""
-    return [Frame(name=frame_name(p, root), image=p.resolve(), q=np.array([1.0, 0, 0, 0]), t=np.zeros(3),
-                  sequence="query" if sequential else "", index=i, split="test", K=K, distortion=distortion)
-            for i, p in enumerate(paths)]
-
-
-def training_camera(train: Sequence, paths: Sequence[Path]) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(K, distortion)`` of the run's training views, for ``--refine`` without ``--intrinsics``:
-    the one camera they share, for query images of their size; else one line saying to give
-    ``--intrinsics``."""
-    from PIL import Image
-
-    cams = [f for f in train if f.K is not None]
-    if not cams:
-        raise TransCampError("--refine needs --intrinsics: the run's training views have no camera matrix")
-    K, dist = cams[0].K, cams[0].distortion
-    same = all(np.allclose(f.K, K) and (f.distortion is None) == (dist is None)
-               and (dist is None or np.allclose(f.distortion, dist)) for f in cams)
-    if len(cams) < len(train) or not same:
-        raise TransCampError("--refine needs --intrinsics: the run's training views have more than one camera")
-    with Image.open(cams[0].image) as im:
-        size = im.size
-    for p in paths:
-        with Image.open(p) as im:
-            if im.size != size:
-                raise TransCampError(f"--refine needs --intrinsics for image {p}: it is {im.size[0]}x{im.size[1]}, "
-                                     f"the training camera's images {size[0]}x{size[1]}")
-    return np.asarray(K, np.float64), dist
-
-
 def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,
                    pattern: str = "*") -> FeatureThread | None:
     """Start describing a folder's images in a thread, with the run's feature settings, before
-    the run loads (:func:`network_run`; in PyTorch, 3-4 s of start-up); None where the run matches
+    the run loads (``Localizer.from_run``; in PyTorch, 3-4 s of start-up); None where the run matches
     no pairs or the input is not a readable folder of images (:func:`localize` then reports what
     is wrong)."""
     cfg = read_run_config(run_folder(checkpoint, "--checkpoint"))
@@ -335,7 +255,8 @@ def check_outputs(out: str | Path, checkpoint: str | Path, images: str | Path, i
     out = Path(out)
     folder = run_folder(checkpoint, "--checkpoint")
     inputs = [Path(checkpoint), *(folder / n for n in RUN_FILES), intrinsics]
-    for path, kind in [(out, POSES_FILE), *(zip(refine_outputs(out), (POSES_FILE, REFINE_REPORT)) if refine else ())]:
+    refined = refine_outputs(out) if refine is not None else ()
+    for path, kind in [(out, POSES_FILE), *zip(refined, (POSES_FILE, REFINE_REPORT))]:
         check_output(path, "--out", kind, files_of(images, *inputs), force)
     return out
 
@@ -343,17 +264,19 @@ def check_outputs(out: str | Path, checkpoint: str | Path, images: str | Path, i
 def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequential: bool | None = None,
              window: int | None = None, skip: int | None = None, every: int = 1, device: str = "auto",
              cache_dir: str | Path | None = None, intrinsics: str | Path | None = None, decoder: str = "auto",
-             pattern: str = "*", progress: bool = True, refine: bool | dict = False,
+             pattern: str = "*", progress: bool = True, refine: RefineRequest | None = None,
              early: FeatureThread | None = None, correction: dict | None = None,
-             force: bool = False) -> LocalizeResult:
+             force: bool = False, engine: str = "auto") -> LocalizeResult:
     """Predict the poses of a folder of images or a video and write the poses file ``out``
     (checked first: :func:`check_outputs`; ``force`` replaces a file of another kind).
 
-    ``refine``: refine them against the map of the run's training views (a dict: ``refine``
-    settings overriding the run's); needs ``intrinsics``. ``early``: features of the images begun
-    before (:func:`early_features`), taken where its settings are the run's. ``correction``:
-    ``{"scale": S, "threshold": T}`` for an anchored run (``Run.set_correction``; None keeps the run's).
+    ``refine``: refine them against the map of the run's training views (``RefineRequest``;
+    True: with the run's settings), with ``intrinsics`` or the training views' camera. ``early``:
+    features of the images begun before (:func:`early_features`), taken where its settings are
+    the run's. ``correction``: ``{"scale": S, "threshold": T}`` for an anchored run
+    (``Run.set_correction``; None keeps the run's). ``engine``: ``Localizer.from_run``'s.
     """
+    refine = RefineRequest.of(refine)
     out = check_outputs(out, checkpoint, images, intrinsics, refine, force)
     if every < 1:
         raise TransCampError(f"--every must be >= 1, got {every}")
@@ -364,23 +287,10 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     if images.is_file() and not video:
         raise TransCampError(f"--images {images}: not a folder or a video ({', '.join(VIDEO_EXTS)})")
     sequential = video if sequential is None else sequential
-    run, device = network_run(checkpoint, device, refine, correction)
-    exported = getattr(run.model, "takes_arrays", False)
-    shrink = run.set_correction(**(correction or {}))
-    run_dir = run.run_dir
-    window = run.window_size if window is None else int(window)
-    skip = run.skip if skip is None else int(skip)
-    if window < 1 or skip < 1:
-        raise TransCampError(f"--window and --skip must be >= 1, got {window} and {skip}")
-    if not run.uses_graph:
-        window = 1
+    loc = Localizer.from_run(checkpoint, engine, device, refine, correction, option="--checkpoint")
+    run = loc.run
+    window, skip = loc.window_settings(window, skip)
     K = read_intrinsics(Path(intrinsics) if intrinsics is not None else None)
-    overrides = refine if isinstance(refine, dict) else None
-    train = None
-    if refine:
-        train = run.training_frames()
-        check_refine([], train, overrides, run)
-    report = None
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-") as tmp:
         work = Path(tmp)
         if video:
@@ -389,65 +299,55 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
             paths, root = list_images(images, every, pattern), images
         check_intrinsics_sizes(K, paths, intrinsics)
         distortion = None
-        if refine and K is None:
-            K, distortion = training_camera(train, paths)
+        if refine is not None and K is None:
+            K, distortion = training_camera(loc.training_frames(), paths)
             print(f"transcamp localize: --refine with the training views' camera (fx {K[0, 0]:g}, fy {K[1, 1]:g}, "
                   f"cx {K[0, 2]:g}, cy {K[1, 2]:g}{', with its distortion' if distortion is not None else ''}); "
                   "give --intrinsics for images of another camera", file=sys.stderr)
         frames = query_frames(paths, root, sequential, K, distortion)
-        cache_root = Path(cache_dir) if cache_dir is not None else work / "cache"
-        persist = cache_dir is not None  # a temporary cache: its matches are only held in memory
-        settings = graph_settings(run.config["graph"])
         computed = None
         if early is not None:
             done = early.collect()
-            if early.settings.matches(settings):
+            if early.settings.matches(graph_settings(run.config["graph"])):
                 computed = {f.name: done[f.name] for f in frames if f.name in done}
-        features = None  # local features in worker processes while the backbone runs (docs/usage.md, "Speed")
-        if run.uses_graph and window > 1:
-            features = prefetch_features(graph_cache_dir(frames, cache_root), settings, frames,
-                                           run.config["graph"].get("workers"), computed)
-        emb = embed(frames, cache_root, run.config["backbone"], device, progress=progress, as_numpy=exported)[0]
-        graph = None
-        if features is not None:
-            features.wait()
-            windows, _ = inference_windows(frames, window, skip, emb, unordered=not sequential)
-            graph = prepare_graph_cache(frames, cache_root, run.config["graph"], progress,
-                                          pairs=window_pairs(frames, windows), summary=False, keep=True,
-                                          persist=persist)
-        model = run.model if exported else run.model.to(device)
-        q, t, extras = predict_frames(model, frames, graph, emb, run.normalizer, window, skip,
-                                        device, progress=progress, unordered=not sequential,
-                                        images=run.image_source(),
-                                        anchors=run.anchors(frames, emb, cache_root, progress, train, persist))
-        q_raw, t_raw = q, t
-        if refine:
-            queries = graph if graph is not None else prepare_graph_cache(frames, cache_root, run.config["graph"],
-                                                                            progress, pairs=[])
-            q, t, report = refine_run_predictions(run, frames, q, t, extras["windows"], query_cache=queries,
-                                                    overrides=overrides, progress=progress, train_frames=train,
-                                                    query_embeddings=emb)
+        pred = loc.predict(frames, Path(cache_dir) if cache_dir is not None else work / "cache", window, skip,
+                           unordered=not sequential, persist=cache_dir is not None, computed=computed,
+                           progress=progress)  # (a temporary cache: its matches are only held in memory)
+    q, t, report, shrink = pred.q, pred.t, pred.report, loc.correction
     names = [f.name for f in frames]
-    no_edge = np.asarray(extras["no_edge"], bool) if graph is not None else np.zeros(len(frames), bool)
+    no_edge = np.asarray(pred.extras["no_edge"], bool) if pred.graph else np.zeros(len(frames), bool)
     mode = "sequential" if sequential else "unordered"
-    header = [f"transcamp localize: run {run_dir} (variant {run.variant}, step {run.step})",
+    header = [f"transcamp localize: run {run.run_dir} (variant {run.variant}, step {run.step}, engine "
+              f"{loc.engine.name})",
               f"input {images} ({'video' if video else 'folder'}, every {every}), {len(frames)} frames, "
               f"{mode} windows of {window} (skip {skip}); translation in the training data's units" +
               (f"; learned correction: scale {shrink['correction_scale']:g}, threshold "
                f"{shrink['correction_threshold']:g}" if shrink else ""),
               f"frames without a verified match in their window: {int(no_edge.sum())} "
-              f"(listed as '# {NO_EDGES_PREFIX} NAME')" if graph is not None else
+              f"(listed as '# {NO_EDGES_PREFIX} NAME')" if pred.graph else
               f"variant {run.variant}: no view graph (every image regressed alone)"]
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
     if report is not None:
         raw_path, csv_path = refine_outputs(out)
-        raw = write_poses(raw_path, names, q_raw, t_raw, comment="\n".join(header + ["poses before --refine"]))
+        raw = write_poses(raw_path, names, pred.q_raw, pred.t_raw,
+                          comment="\n".join(header + ["poses before --refine"]))
         report.write_csv(csv_path)
         header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
     out = write_poses(out, names, q, t, comment="\n".join(header))
-    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, q_raw, t_raw,
-                          extras.get("windows"))
+    return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, pred.q_raw, pred.t_raw,
+                          pred.windows, loc.engine.name)
+
+
+def read_engine(path: str | Path) -> str | None:
+    """The engine named in the header of a poses file written by ``localize`` (None: not named)."""
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        if not line.startswith("#"):
+            break
+        found = re.search(r"\bengine (\w+)\)", line)
+        if found:
+            return found.group(1)
+    return None
 
 
 def read_no_edges(path: str | Path) -> list[str]:
@@ -487,6 +387,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     add_correction_arguments(parser)
     parser.add_argument("--cache", type=Path, default=None, help="keep features/matches here (default: temporary)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
+    parser.add_argument("--engine", default="auto", choices=ENGINES,
+                        help="auto: ONNX Runtime from the run's cached export where it can, else PyTorch (default)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -499,7 +401,7 @@ def run(args: argparse.Namespace) -> int:
         result = localize(args.checkpoint, args.images, args.out, args.sequential, args.window, args.skip,
                           args.every, args.device, args.cache, args.intrinsics, args.decoder, args.glob,
                           progress=not args.quiet, refine=refine, early=early, correction=correction_request(args),
-                          force=args.force)
+                          force=args.force, engine=args.engine)
     finally:
         if early is not None:
             early.collect()  # (a thread still inside OpenCV when the interpreter exits aborts the process)

@@ -14,20 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import yaml
 
-from transcamp.anchors import query_anchors
 from transcamp.config import RunSettings, cache_root, check_correction, data_sections
 from transcamp.data import embed, image_source
 from transcamp.datasets import load_section
 from transcamp.errors import TransCampError, one_line
-from transcamp.graph.cache import window_pairs
 from transcamp.graph.prepare import prepare_graph_cache
 from transcamp.io import write_atomic_text, write_atomic_torch
 from transcamp.lazy_torch import torch
 from transcamp.model.weights import read_torch_file
-from transcamp.predict import inference_windows, predict_frames
 from transcamp.preprocess import PoseNormalizer
 
 CHECKPOINT_FORMAT = 2
@@ -111,7 +107,8 @@ def find_run_dir(path: str | Path, option: str = "--run") -> Path:
 class Run(RunSettings):
     """A trained run read back from its directory (its windows and graph use: ``config.RunSettings``).
 
-    ``model`` is a localizer in eval mode (a network, or the ``RetrievalLocalizer``); ``config``
+    ``model`` is a localizer in eval mode (a network, or the ``RetrievalLocalizer``; its poses:
+    ``localizer.Localizer(run).predict``); ``config``
     the resolved training config; ``normalizers`` the ``PoseNormalizer`` of each dataset of the
     run (``normalizer`` the first's); ``step`` the optimisation steps done; ``feature_dim`` the
     embedding size.
@@ -174,36 +171,6 @@ class Run(RunSettings):
         if not 0 <= data_index < len(sections):
             raise TransCampError(f"--data {data_index}: the run has {len(sections)} dataset(s)")
         return load_section(sections[data_index]).split("train")
-
-    def anchors(self, frames: Sequence, embeddings: torch.Tensor, cache_dir=None, progress: bool = True,
-                train_frames: Sequence | None = None, persist: bool = True):
-        """``predict_frames(anchors=)`` for a model that matches its anchors (``model.anchor_geometry``;
-        ``train_frames``: the run's training split when the caller has read it already;
-        ``persist=False``: ``cache_dir`` is temporary, write no match files there), else None."""
-        if not getattr(self.model, "anchor_geometry", False):
-            return None
-        train = self.training_frames() if train_frames is None else list(train_frames)
-        return query_anchors(self.model, frames, embeddings, train, self.cache_dir(cache_dir), self.config["graph"],
-                             progress, anchor_cache_root=self.cache_dir(), persist=persist)
-
-    def predict(self, frames: Sequence, device: str | torch.device = "cpu", cache_dir=None,
-                progress: bool = True, normalizer=None, skip: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Embeddings + graph (from the run's caches) + :func:`predict_frames` in one call.
-
-        ``normalizer`` overrides the run's own (e.g. for another dataset of a multi-dataset run);
-        ``skip`` the run's ``graph.skip`` (windows take every skip-th frame of ``frames``).
-        """
-        emb = self.embeddings(frames, device, cache_dir, progress)
-        skip = self.skip if skip is None else int(skip)
-        graph = None
-        if self.uses_graph:  # (only the pairs its windows read are matched)
-            windows, _ = inference_windows(frames, self.window_size, skip, emb, self.unordered)
-            graph = self.graph_cache(frames, cache_dir, progress, pairs=window_pairs(frames, windows))
-        model = self.model.to(device)
-        return predict_frames(model, frames, graph, emb, normalizer if normalizer is not None else self.normalizer,
-                              self.window_size, skip, device, progress=progress,
-                              unordered=self.unordered, images=self.image_source(),
-                              anchors=self.anchors(frames, emb, cache_dir, progress))
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu", option: str = "--run") -> Run:

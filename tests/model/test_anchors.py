@@ -383,3 +383,20 @@ def test_triangulation_starts_the_centre_where_the_anchor_rays_meet():
     assert torch.allclose(torch.jit.script(robust)(feed4)["t"], out_r["t"], atol=1e-6)
     with pytest.raises(TransCampError, match="anchor_ray_sigma_deg"):
         ModelConfig(backbone="none", feature_dim=C, anchor="retrieval", anchor_ray_sigma_deg=-1.0)
+
+
+def test_anchor_pairs_get_their_two_view_poses_whatever_graph_two_view_says(synth_scene, tmp_path):
+    """The anchors' geometry is the pairs' two-view poses: with ``graph.two_view: false`` (the default
+    of configs without it) they were never computed, and every start fell back to the raw anchor pose."""
+    from transcamp.anchors import GEOMETRY_DIM, _match_pairs
+    from transcamp.config import load_config
+    from transcamp.datasets import load_section
+
+    cfg = load_config("synth", [f"data.root={synth_scene}", "graph.two_view=false", "graph.max_keypoints=256",
+                                "graph.long_side=256"])
+    ds = load_section(cfg["data"] if isinstance(cfg["data"], dict) else cfg["data"][0])
+    train = ds.split("train")[:6]
+    index = np.array([[1, 2], [0, 2], [3, 4]])
+    geometry = _match_pairs(train[:3], train, index, tmp_path, cfg["graph"], progress=False)
+    assert geometry.shape == (3, 2, GEOMETRY_DIM)
+    assert (np.abs(geometry[..., 4:7]).sum(-1) > 0.5).sum() >= 4, geometry

@@ -11,7 +11,7 @@ from helpers import tiny_overrides
 
 import transcamp.graph.prepare as prep
 from transcamp import cli
-from transcamp.cliargs import refine_request
+from transcamp.cliargs import RefineRequest, refine_request
 from transcamp.config import load_config
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run
@@ -61,7 +61,8 @@ def test_eval_refine_set_overrides_the_runs_settings(run_dir, tmp_path):
     bad = argparse.Namespace(refine=False, refine_set=["viewz=3"])
     with pytest.raises(TransCampError, match="--refine-set 'viewz=3': unknown refine setting"):
         refine_request(bad)
-    assert refine_request(argparse.Namespace(refine=True, refine_set=[])) is True
+    assert refine_request(argparse.Namespace(refine=True, refine_set=[])) == RefineRequest({})
+    assert refine_request(argparse.Namespace(refine=False, refine_set=[])) is None
 
 
 def test_localize_refine(run_dir, synth_scene, tmp_path, capsys):

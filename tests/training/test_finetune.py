@@ -11,6 +11,7 @@ from helpers import assert_localize_matches_eval, tiny_overrides
 from transcamp.config import load_config
 from transcamp.data import image_source
 from transcamp.errors import TransCampError
+from transcamp.localizer import Localizer
 from transcamp.model import build_backbone, build_model
 from transcamp.predict import predict_frames
 from transcamp.preprocess import FrameImages
@@ -103,7 +104,8 @@ def test_reloaded_run_predicts_from_images_like_the_trained_model(runs):
     from transcamp.datasets import load_dataset
 
     frames = load_dataset("7scenes", root).split("test")[:8]
-    q, t, _ = run.predict(frames, cache_dir=cache, progress=False)
+    pred = Localizer(run, cache_dir=cache).predict(frames)
+    q, t = pred.q, pred.t
     emb = run.embeddings(frames, cache_dir=cache, progress=False)
     graph = run.graph_cache(frames, cache_dir=cache, progress=False)
     q2, t2, _ = predict_frames(res.model.eval(), frames, graph, emb, run.normalizer, run.window_size,

@@ -13,6 +13,7 @@ KINDS = {
     "graph": ("transcamp.bench.graph", "cost of feature extraction and matching on real images"),
     "accuracy": ("transcamp.bench.accuracy", "every variant trained and evaluated on the real captures"),
     "scale": ("transcamp.bench.scale", "time, memory and cache size per stage at 1k-4k frames, and their growth"),
+    "serve": ("transcamp.bench.serve", "throughput, latency and memory of `transcamp serve` under 1-16 clients"),
 }
 
 

@@ -62,12 +62,13 @@ from transcamp.cliargs import default_shared_data, parse_size
 from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
-from transcamp.exported import bank_path, network_path, read_run_config, why_not
+from transcamp.exported import bank_path, network_path
 from transcamp.graph.cache import GraphSettings
 from transcamp.graph.features import extract, load_gray
 from transcamp.graph.matching import match_pair
 from transcamp.graph.viewgraph import build_graph, collate
 from transcamp.hardware import cpu_model, machine_report, resolve_device
+from transcamp.localize import read_engine
 from transcamp.metrics import json_safe
 from transcamp.model import build_backbone, build_model
 from transcamp.model.backbones import OUT_DIMS
@@ -82,6 +83,9 @@ FPS_TARGET = 5.0
 NETWORKS = {"posenet": "posenet", "transcamp": "transcamp", "transcamp_no_temporal": "graph"}
 RUNTIME_ROWS = ("torch_contiguous", "torch", "onnxruntime", "openvino")
 LOCALIZE_MODES = ("sequential", "unordered")
+# the engine a localize named in its poses file -> how the record says it (localizer.Localizer.from_run)
+ENGINE_NAMES = {"onnxruntime": "ONNX Runtime, from the run's cached export (no torch imported)",
+                "pytorch": "PyTorch"}
 
 
 class PeakMemory:
@@ -312,9 +316,7 @@ def measure_localize(run_dir: Path, scene: Path, frames: int, repeats: int, mode
     ``first_run_seconds``), as a user's first localize of a run does; the export is removed afterwards."""
     out: dict = {"frames": frames, "startup_seconds": [], "startup_exported_seconds": [], "definition": (
         "wall time of `python -m transcamp localize` (fresh process, fresh cache) from images on disk to the poses "
-        "file, after a first run that cached the network's ONNX export; fps = frames / wall time"),
-        "network": "PyTorch (" + reason + ")" if (reason := why_not(read_run_config(run_dir), "cpu")) else
-        "ONNX Runtime, from the run's cached export (no torch imported)"}
+        "file, after a first run that cached the network's ONNX export; fps = frames / wall time")}
     walls: dict[str, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory(prefix="transcamp-localize-bench-") as tmp:
         for r in range(-1, repeats):
@@ -332,6 +334,7 @@ def measure_localize(run_dir: Path, scene: Path, frames: int, repeats: int, mode
                     raise TransCampError(f"bench speed: transcamp localize failed: {done.stderr.strip()[-2000:]}")
                 if r < 0:
                     out["first_run_seconds"] = wall
+                    out["network"] = ENGINE_NAMES.get(read_engine(Path(tmp) / f"{mode}-{r}.txt"), "unknown")
                     continue
                 walls[mode].append(wall)
             if r >= 0:

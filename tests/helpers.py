@@ -113,3 +113,12 @@ def layer_graph(N=5, B=1, edges=((0, 1), (1, 2), (3, 4)), real=None):
     adj = adj + torch.eye(N) * 0.5 * node_mask[:, None, :]
     return torch.randn(B, N, D), torch.randn(B, N, N, D), adj, em, node_mask
 
+
+def view_page_data(page: Path) -> dict:
+    """The data a `transcamp view` page's script reads (its JSON block)."""
+    import json
+    import re
+
+    found = re.search(r'<script type="application/json" id="transcamp-data">(.*?)</script>',
+                      page.read_text(encoding="utf-8"), re.S)
+    return json.loads(found.group(1))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import csv
-import json
 import os
 import re
 import shutil
@@ -21,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from helpers import tiny_run
+from helpers import tiny_run, view_page_data
 
 from transcamp import cli
 from transcamp.datasets import load_section
@@ -62,12 +61,6 @@ def evaluated(tmp_path_factory, synth_scene):
     return run_dir, base / "eval", page, notes
 
 
-def page_data(page: Path) -> dict:
-    text = page.read_text(encoding="utf-8")
-    found = re.search(r'<script type="application/json" id="transcamp-data">(.*?)</script>', text, re.S)
-    return json.loads(found.group(1))
-
-
 def per_frame(eval_dir: Path) -> list[dict]:
     with open(eval_dir / "per_frame.csv", newline="", encoding="utf-8") as fh:
         return list(csv.DictReader(fh))
@@ -78,7 +71,7 @@ def test_page_holds_every_camera_and_works_offline(evaluated):
     text = page.read_text(encoding="utf-8")
     assert not re.search(r"<script[^>]+src=", text), "the page loads a script from outside"
     assert "Plotly.newPlot" in text and len(text) > 3_000_000  # plotly's bundle is inside
-    data = page_data(page)
+    data = view_page_data(page)
     rows = per_frame(eval_dir)
     assert data["frames"]["names"] == [r["name"] for r in rows]
     assert [e["label"] for e in data["estimates"]] == ["transcamp", "transcamp+refine"]
@@ -136,7 +129,7 @@ def test_without_a_cached_map_the_page_draws_no_points_and_says_so(evaluated, tm
     assert any(n.startswith("no view graphs") for n in notes)
     text = page.read_text(encoding="utf-8")
     assert "no refinement map is cached" in text and "map (" not in text
-    assert page_data(page)["windows"] == []
+    assert view_page_data(page)["windows"] == []
 
 
 def test_thumbnails_shrink_to_their_budget():
@@ -211,7 +204,8 @@ def test_eval_writes_its_view_unless_told_not_to(evaluated, tmp_path, capsys):
     run_dir = evaluated[0]
     assert cli.main(["eval", "--run", str(run_dir), "--out", str(tmp_path / "a"), "--quiet", "--device", "cpu"]) == 0
     assert is_view_page(tmp_path / "a" / "view.html") and "view.html" in capsys.readouterr().out
-    assert page_data(tmp_path / "a" / "view.html")["frames"]["names"] == page_data(evaluated[2])["frames"]["names"]
+    names = view_page_data(tmp_path / "a" / "view.html")["frames"]["names"]
+    assert names == view_page_data(evaluated[2])["frames"]["names"]
     assert cli.main(["eval", "--run", str(run_dir), "--out", str(tmp_path / "b"), "--quiet", "--device", "cpu",
                      "--no-view"]) == 0
     assert not (tmp_path / "b" / "view.html").exists()

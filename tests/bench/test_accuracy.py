@@ -6,12 +6,14 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import view_page_data
 
 from transcamp.bench import accuracy as A
 from transcamp.bench import records as R
 from transcamp.bench.captures import FIELD_LEVELS, REFERENCE_SPREAD_M, load_spec, packaged_names
 from transcamp.cli import main
 from transcamp.errors import TransCampError
+from transcamp.view.scene import is_view_page
 
 TINY = [
     "--set",
@@ -94,6 +96,10 @@ def test_tiny_run_writes_results_and_resumes(capture, tmp_path, capsys, monkeypa
     md = (out / "results.md").read_text()
     assert all(f"| {v} |" in md for v in VARIANTS) and "--steps 2" in md
     assert (out / f"{cap}_cdf.png").stat().st_size > 1000
+    view = out / f"{cap}_view.html"
+    assert is_view_page(view) and entry["view"] == str(view)
+    labels = {e["label"] for e in view_page_data(view)["estimates"]}
+    assert len(labels) >= len(VARIANTS) - 1, labels  # (every variant's eval on the page; +refine adds its raw poses)
     refine = entry["variants"]["retrieval+refine"]
     assert 0 <= refine["refined_share"] <= 1 and sum(refine["refine_paths"].values()) == entry["test_frames"]
     assert "| retrieval+refine |" in md and "refined" in md

@@ -49,6 +49,7 @@ from transcamp.model.build import build_network, model_config
 from transcamp.plots import plot_cdf
 from transcamp.refine.runs import config_map
 from transcamp.refine.settings import RefineSettings
+from transcamp.view import write_view
 
 DEFAULT_CAPTURES = "fox,kitti_seq1"
 REFINE_SUFFIX = "+refine"  # VARIANT+refine: the same run, evaluated with `transcamp eval --refine`
@@ -346,11 +347,28 @@ def finish_capture(plan: CapturePlan, records: dict[tuple[str, int], dict], out:
         f" x {len(seeds)} seeds" if len(seeds) > 1 else ""
     )
     entry["cdf"] = str(plot_cdf(out / f"{capture}_cdf.png", curves, units=plan.units, title=title))
+    entry["view"] = str(capture_view(plan, out, capture, seeds[0]))
     entry["seconds"] = entry["prepare_seconds"] + sum(  # (a +refine row scores a run trained for another row)
         v["eval_seconds"] + (0 if name.endswith(REFINE_SUFFIX) else v["train_seconds"])
         for name, v in entry["variants"].items()
     )
     return entry
+
+
+def capture_view(plan: CapturePlan, out: Path, capture: str, seed: int) -> Path:
+    """``OUT/CAPTURE_view.html``: every variant's eval of ``seed`` (retrieval's only run) on one page,
+    over the map and training cameras of the first variant's run (docs/view.md)."""
+    evals, first = [], None
+    for variant, s, job in plan.runs:
+        run_dir, refine = job[1], job[7]
+        if s != seed and not variant.startswith("retrieval"):
+            continue
+        first = first or run_dir
+        evals.append(run_dir / ("eval-test-refine" if refine else "eval-test"))
+    page, notes = write_view(first, list(dict.fromkeys(evals)), out / f"{capture}_view.html")
+    for note in notes:
+        print(f"[bench accuracy] {capture}: {page.name}: {note}", flush=True)
+    return page
 
 
 def _report_run(where: str, record: dict, reused: bool, units: str) -> None:

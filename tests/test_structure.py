@@ -112,3 +112,13 @@ def test_prediction_never_imports_training():
             reach.add(n)
             todo.extend(edges.get(n, ()))
     assert not {n for n in reach if n.startswith("transcamp.training")}
+
+
+def test_the_version_is_declared_once_in_effect():
+    """``transcamp --version`` (the package's ``__version__``) is pyproject.toml's version."""
+    import tomllib
+
+    import transcamp
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    assert transcamp.__version__ == project["version"]

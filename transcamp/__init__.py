@@ -6,4 +6,4 @@ Stages, one module each: ``poses`` (geometry), ``posefile`` (poses files), ``met
 ``model`` (network), ``loss``, ``train``, ``evaluate``, ``localize``, ``demo``, ``bench``.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -1,9 +1,10 @@
 """TransCamP: graph-transformer 6-DoF camera relocalization.
 
-Stages, one module each: ``poses`` (geometry), ``posefile`` (poses files), ``metrics``,
-``datasets`` (readers), ``synth`` (synthetic scene), ``windows`` (frames -> graph windows),
-``features``/``matching``/``viewgraph`` (view graph construction), ``prepare`` (cache),
-``model`` (network), ``loss``, ``train``, ``evaluate``, ``localize``, ``demo``, ``bench``.
+Each pipeline stage is a module named after it (docs/architecture.md lists them all): ``datasets``
+(readers), ``graph`` (features, matches, the view graph and its cache), ``model`` (the network),
+``loss``, ``training``, ``localizer`` (the one prediction sequence behind ``eval``, ``localize``
+and ``serve``), ``refine`` (geometric refinement), ``evaluate``, ``mapping`` (``transcamp map``),
+``view`` (the 3D page), ``score`` and ``formats`` (peer poses files), ``bench``.
 """
 
 __version__ = "0.2.0"

@@ -33,7 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("transcamp.export", "export a trained model to TorchScript or ONNX"),
     "demo": ("transcamp.demo", "the whole pipeline on the synthetic scene"),
     "view": ("transcamp.view", "one offline HTML page: the map, the cameras and the localizations in 3D"),
-    "bench": ("transcamp.bench", "benchmarks: speed, graph, accuracy, scale"),
+    "bench": ("transcamp.bench", "benchmarks: speed, graph, accuracy, scale, serve"),
 }
 
 

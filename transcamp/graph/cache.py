@@ -177,7 +177,7 @@ def select_pairs(
 
 def window_pairs(frames: Sequence, windows: Sequence[Sequence[int]]) -> list[tuple[str, str]]:
     """The frame pairs inside the windows: the only pairs prediction reads, hence the only ones to match
-    (``localize``, ``Run.predict``, refine's query cache)."""
+    (``localizer.Localizer.predict``, refine's query cache)."""
     pairs = {canonical(frames[a].name, frames[b].name) for w in windows for a in w for b in w if a != b}
     return sorted(pairs)
 

@@ -57,7 +57,7 @@ def prepare_graph_cache(frames: Sequence, cache_root: str | Path, graph_cfg: dic
 
     Pairs follow ``graph.pairs`` / ``neighbours`` / ``retrieval_pairs`` (temporal pairs a multiple
     of ``graph.skip`` apart: :func:`pair_stride`) unless ``pairs`` names exactly the pairs to match
-    (``localize``, ``Run.predict``: only those their windows use). ``summary=False``
+    (``localizer.Localizer.predict``: only those its windows use). ``summary=False``
     skips the statistics (they read every feature and match file back: ~1 s per 100 frames).
     ``keep``: the returned cache holds the matches it computed in memory (``GraphCache(keep_computed=)``);
     ``persist=False`` (with ``keep``): it only holds them, writing no match files (``GraphCache(persist=)``).

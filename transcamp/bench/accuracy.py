@@ -347,7 +347,7 @@ def finish_capture(plan: CapturePlan, records: dict[tuple[str, int], dict], out:
         f" x {len(seeds)} seeds" if len(seeds) > 1 else ""
     )
     entry["cdf"] = str(plot_cdf(out / f"{capture}_cdf.png", curves, units=plan.units, title=title))
-    entry["view"] = str(capture_view(plan, out, capture, seeds[0]))
+    entry["view"] = str(capture_view(plan, records, out, capture, seeds[0]))
     entry["seconds"] = entry["prepare_seconds"] + sum(  # (a +refine row scores a run trained for another row)
         v["eval_seconds"] + (0 if name.endswith(REFINE_SUFFIX) else v["train_seconds"])
         for name, v in entry["variants"].items()
@@ -355,16 +355,18 @@ def finish_capture(plan: CapturePlan, records: dict[tuple[str, int], dict], out:
     return entry
 
 
-def capture_view(plan: CapturePlan, out: Path, capture: str, seed: int) -> Path:
+def capture_view(plan: CapturePlan, records: dict[tuple[str, int], dict], out: Path, capture: str,
+                 seed: int) -> Path:
     """``OUT/CAPTURE_view.html``: every variant's eval of ``seed`` (retrieval's only run) on one page,
-    over the map and training cameras of the first variant's run (docs/view.md)."""
+    over the map and training cameras of the first variant's run (docs/view.md). A run's eval folder
+    is the refined one where its record was refined (``+refine`` rows, and ``auto`` where map chose to)."""
     evals, first = [], None
     for variant, s, job in plan.runs:
-        run_dir, refine = job[1], job[7]
         if s != seed and not variant.startswith("retrieval"):
             continue
+        run_dir = job[1]
         first = first or run_dir
-        evals.append(run_dir / ("eval-test-refine" if refine else "eval-test"))
+        evals.append(run_dir / ("eval-test-refine" if records[(variant, s)].get("refine") else "eval-test"))
     page, notes = write_view(first, list(dict.fromkeys(evals)), out / f"{capture}_view.html")
     for note in notes:
         print(f"[bench accuracy] {capture}: {page.name}: {note}", flush=True)

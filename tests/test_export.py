@@ -116,6 +116,32 @@ def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, caps
         assert anchors["per_node"] == per_node and len(anchors["training_frames"]) == anchors["bank"]
 
 
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_export_of_a_gated_run(tmp_path_factory, synth_scene, tmp_path, fmt):
+    """model.correction_gate learned: the gate is inside the exported network, whose poses match
+    PyTorch's with gates that differ per node; a closed gate (the start alone) exports other poses."""
+    from model.test_gate import RUN_OVERRIDES
+
+    from transcamp.export import export_loaded
+
+    run = load_run(tiny_run(tmp_path_factory, synth_scene, "transcamp", *RUN_OVERRIDES, label="gated"))
+    head = run.model.gate_head.mlp[2]
+    torch.nn.init.normal_(head.weight, generator=torch.Generator().manual_seed(0))   # gates away from 0.5
+    out = tmp_path / f"gated.{fmt}"
+    meta = export_loaded(run, fmt, out)
+    assert meta["max_abs_diff"] <= ATOL
+    net = build_exportable(run)
+    inputs = example_inputs(2, 5, run.feature_dim, meta["corr_per_edge"], seed=3, bank=meta["anchors"]["bank"],
+                            bank_pose=run.model.anchor_pose, per_node=meta["anchors"]["per_node"])
+    ref = reference_outputs(net, inputs)
+    fn = load_exported(out)
+    for r, g in zip(ref[:2], fn(*feed(inputs, net))[:2]):
+        np.testing.assert_allclose(g, r, atol=ATOL)
+    torch.nn.init.zeros_(head.weight)
+    torch.nn.init.constant_(head.bias, -1e4)
+    assert not np.allclose(reference_outputs(build_exportable(run), inputs)[1], ref[1], atol=1e-4)
+
+
 def test_export_metadata_and_posenet(tmp_path_factory, synth_scene, tmp_path):
     run = tiny_run(tmp_path_factory, synth_scene, "posenet")
     meta = export_run(run, "onnx", tmp_path / "posenet.onnx")

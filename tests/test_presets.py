@@ -176,7 +176,8 @@ BAD = {"variant": "nope", "hidden_dim": 3, "heads": 0, "mpnn_layers": -1, "graph
        "attention_scope": "local", "use_corr": "maybe", "use_fmap": 1, "norm": "group", "ffn_mult": 0, "dropout": 1.0,
        "edge_head": "both", "input_norm": "l1", "anchor": "nearest", "anchor_votes": 0, "anchor_frame": "anchor",
        "anchor_geometry": "true-ish", "anchor_triangulate": 1, "anchor_ray_sigma_deg": -1.0,
-       "anchor_translation": "anchor", "correction_scale": 1.5, "correction_threshold": -0.1}
+       "anchor_translation": "anchor", "correction_scale": 1.5, "correction_threshold": -0.1,
+       "correction_gate": "open"}
 
 
 @pytest.mark.parametrize("key", sorted(DEFAULTS["model"]))

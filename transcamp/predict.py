@@ -30,7 +30,7 @@ from transcamp.poses import quat_canonical, quat_normalize
 from transcamp.windows import neighbour_windows, test_windows
 
 # per-node outputs of a localizer that predictions keep, one value per frame
-PER_FRAME_OUTPUTS = ("retrieved", "similarity")
+PER_FRAME_OUTPUTS = ("retrieved", "similarity", "gate")  # gate: model.correction_gate
 
 
 class Engine(Protocol):

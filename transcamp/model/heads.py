@@ -65,3 +65,22 @@ class RelativePoseHead(nn.Module):
             x = e
         out = p + self.mlp(x)
         return unit_canonical(out[..., :4]), out[..., 4:]
+
+
+class CorrectionGate(nn.Module):
+    """How far a node trusts its anchors' start: ``g = sigmoid(MLP([h_i ⊕ quality_i])) [B,N,1]`` in [0, 1].
+
+    ``h [B,N,D]`` the node's final features, ``quality [B,N,Q]`` its start-quality inputs (the
+    anchored network's :meth:`~transcamp.model.network.TransCamP._start_quality`). The last layer
+    starts at zero, so every node starts at ``g = 0.5``: half the correction, trained from there.
+    """
+
+    def __init__(self, dim: int, quality_dim: int):
+        super().__init__()
+        hidden = max(8, dim // 4)
+        self.mlp = nn.Sequential(nn.Linear(dim + quality_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        nn.init.zeros_(self.mlp[2].weight)
+        nn.init.zeros_(self.mlp[2].bias)
+
+    def forward(self, h: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.mlp(torch.cat((h, quality.to(h.dtype)), -1)))

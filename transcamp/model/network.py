@@ -12,6 +12,7 @@ Pipeline (``variant="transcamp"``)::
     z, e, att = GraphTransformer^L(z, e, A)   (eqs. 4-7)         skipped by ``temporal``
     z   = TemporalEncoder^L(z, order)                            skipped by ``graph``
     (ω_i, t_i) = AbsHead(z_i, p_i);  (ω_ij, t_ij) = RelHead(e_ij | z_i, z_j, rel_init_ij)
+          (anchored, ``correction_gate="learned"``: p_i ⊕ g_i·Δ_i, g_i = Gate(z_i, start quality))
 
 ``posenet`` regresses each image alone (MLP on ``x_i``); its edge outputs are the relative poses
 implied by its absolute predictions and its attention the identity.
@@ -40,7 +41,7 @@ from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
 from .graph_transformer import GraphTransformerLayer
-from .heads import AbsolutePoseHead, RelativePoseHead, unit_canonical
+from .heads import AbsolutePoseHead, CorrectionGate, RelativePoseHead, unit_canonical
 from .mpnn import CorrespondenceEncoder, MPNNLayer
 from .temporal import TemporalEncoder
 
@@ -85,6 +86,7 @@ class ModelConfig:
     anchor_translation: str = _M["anchor_translation"]
     correction_scale: float = _M["correction_scale"]
     correction_threshold: float = _M["correction_threshold"]
+    correction_gate: str = _M["correction_gate"]
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -109,6 +111,9 @@ class ModelConfig:
             raise TransCampError("model.anchor_geometry needs model.anchor: retrieval")
         check_correction(self.correction_scale, self.correction_threshold, "model.correction_scale",
                          "model.correction_threshold", regressed=self.anchor_translation == "regressed")
+        if self.correction_gate != "none" and self.anchor == "none":
+            raise TransCampError("model.correction_gate needs model.anchor: retrieval (it gates the correction of "
+                                 "the anchors' start); set model.correction_gate=none")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -171,6 +176,8 @@ class TransCamP(nn.Module):
     ``cfg.anchor_translation="regressed"``: only the rotation starts at the anchor's; the centre
     is regressed as a plain model regresses it, the anchor's centre one of its inputs (where the
     rays are nearly parallel, as along a road, the meeting point is ill-posed).
+    ``cfg.correction_gate="learned"``: each node also predicts ``gate [B,N]`` in [0, 1], the share
+    of its correction it takes, in training too (:meth:`_start_quality` lists the gate's inputs).
 
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
@@ -229,6 +236,9 @@ class TransCamP(nn.Module):
         self.abs_head = AbsolutePoseHead(D)
         edge_mode = cfg.edge_head if layers["graph"] > 0 else "nodes"
         self.rel_head = None if self.is_posenet else RelativePoseHead(D, edge_mode)
+        self.gated = self.anchored and cfg.correction_gate == "learned"
+        quality_dim = 2 + (1 if self.anchor_geometry else 0) + (4 if self.anchor_triangulate else 0)
+        self.gate_head = CorrectionGate(D, quality_dim) if self.gated else None
 
     # ------------------------------------------------------------------ anchors
     def set_anchors(self, features: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> None:
@@ -286,6 +296,38 @@ class TransCamP(nn.Module):
         point, spread, ok = intersect_rays_tensor(pose[..., 4:].double(), rays.double(), valid.double(),
                                                   self.ray_sigma)
         return point.to(geom.dtype), torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt().to(geom.dtype)), -1)
+
+    def _agreement(self, idx: torch.Tensor) -> torch.Tensor:
+        """``[B,N,2]``: how far the anchors ``idx [B,N,k]`` disagree, the RMS distance of their centres
+        from their mean and the mean ``1 - (q_k·q_1)²`` of their rotations against the first's."""
+        pose = self.anchor_pose[idx]
+        centres = pose[..., 4:]
+        spread = (centres - centres.mean(-2, keepdim=True)).pow(2).sum(-1).mean(-1).sqrt()
+        turn = (1.0 - (pose[..., :4] * pose[..., :1, :4]).sum(-1).pow(2)).clamp_min(0.0).mean(-1)
+        return torch.stack((spread, turn), -1)
+
+    def _start_quality(self, adj: torch.Tensor, pair_mask: torch.Tensor, node_mask: torch.Tensor,
+                       anchor_geom: Optional[torch.Tensor], centre: Optional[Tuple[torch.Tensor, torch.Tensor]],
+                       agreement: Optional[torch.Tensor]) -> torch.Tensor:
+        """The gate's inputs on how good a node's start is ``[B,N,Q]``: the mean ``m_ij`` of its edges
+        and the share of the window's other nodes it has an edge with; with geometry, its anchor pair's
+        score; with triangulation, whether the rays met and their spread, and the anchors' agreement
+        (:meth:`_agreement`). Padded nodes get zeros."""
+        N = adj.shape[1]
+        off = pair_mask & ~torch.eye(N, dtype=torch.bool, device=adj.device).unsqueeze(0)
+        degree = off.to(adj.dtype).sum(-1)
+        others = (node_mask.to(adj.dtype).sum(-1, keepdim=True) - 1.0).clamp_min(1.0)
+        parts = [((adj * off.to(adj.dtype)).sum(-1) / degree.clamp_min(1.0)).unsqueeze(-1),
+                 (degree / others).unsqueeze(-1)]
+        if anchor_geom is not None:
+            parts.append(anchor_geom[..., 7:8].to(adj.dtype))
+        if self.anchor_triangulate > 0:
+            if centre is not None and agreement is not None:
+                parts.append(centre[1].to(adj.dtype))
+                parts.append(agreement.to(adj.dtype))
+            else:
+                parts.append(torch.zeros(adj.shape[0], N, 4, dtype=adj.dtype, device=adj.device))
+        return torch.cat(parts, -1) * node_mask.unsqueeze(-1).to(adj.dtype)
 
     def _anchor_inputs(self, idx: torch.Tensor, geom: Optional[torch.Tensor], x: torch.Tensor, keep: torch.Tensor,
                        node_mask: torch.Tensor, centre: Optional[Tuple[torch.Tensor, torch.Tensor]]
@@ -394,20 +436,23 @@ class TransCamP(nn.Module):
         if self.anchor_geometry and (geom is None or geom.shape[:3] != ranked.shape or geom.shape[3] != 8):
             raise TransCampError(f"batch anchor_geom must be anchor_index's shape {ranked.shape} + (8,)")
         centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+        agreement: Optional[torch.Tensor] = None
         if self.anchor_triangulate > 0 and geom is not None:
             if ranked.shape[-1] < self.anchor_triangulate:
                 raise TransCampError(f"this model triangulates from {self.anchor_triangulate} anchors per node, "
                                      f"batch anchor_index has {ranked.shape[-1]}")
             n = self.anchor_triangulate
             centre = self._triangulated(ranked[..., :n], geom[..., :n, :])
+            agreement = self._agreement(ranked[..., :n])
         passes = 1 if self.training else min(self.anchor_votes, ranked.shape[-1])
         outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None,
-                                   centre) for k in range(passes)]
+                                   centre, agreement) for k in range(passes)]
         return outs[0] if len(outs) == 1 else _average_outputs(outs)
 
     def _forward_once(self, batch: Dict[str, torch.Tensor], x: torch.Tensor, fmap: Optional[torch.Tensor],
                       anchor_index: Optional[torch.Tensor], anchor_geom: Optional[torch.Tensor],
-                      centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
+                      centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                      agreement: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
         node_mask = batch["node_mask"]
         B, N = x.shape[0], x.shape[1]
         keep = node_mask.unsqueeze(-1).to(x.dtype)
@@ -464,6 +509,16 @@ class TransCamP(nn.Module):
             h = temporal(h, batch["order"], node_mask)
 
         d = self.abs_head.mlp(h)
+        gate: Optional[torch.Tensor] = None
+        gate_head = self.gate_head
+        if gate_head is not None:
+            quality = self._start_quality(adj, pair_mask, node_mask, anchor_geom if self.anchor_geometry else None,
+                                          centre, agreement)
+            gate = gate_head(h, quality) * keep
+            if self.regressed_translation:  # the centre is the regression itself: only the rotation is gated
+                d = torch.cat((d[..., :4] * gate, d[..., 4:]), -1)
+            else:
+                d = d * gate
         if self.anchored:
             d = self._shrunk(d)
         if self.camera_correction:
@@ -475,7 +530,10 @@ class TransCamP(nn.Module):
         q = torch.where(node_mask.unsqueeze(-1), q, p[..., :4])
         t = t * keep
         edge_q, edge_t = rel_head(h, e, rel_init)
-        return {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
+        out = {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
+        if gate is not None:
+            out["gate"] = gate.squeeze(-1)
+        return out
 
 
 def _average_outputs(outs: List[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:

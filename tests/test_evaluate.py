@@ -49,7 +49,8 @@ def test_eval_writes_every_output_and_matches_score(run_dir, tmp_path, capsys):
 
     with open(out / "per_frame.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert list(rows[0]) == ["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"]
+    assert list(rows[0]) == ["name", "sequence", "translation_error", "rotation_error_deg", "no_edge", "inliers",
+                             "matches", "inlier_ratio", "path", "ok"]
     assert len(rows) == 24 and {r["sequence"] for r in rows} == {"seq-03"}
     te = np.array([float(r["translation_error"]) for r in rows])
     assert np.median(te) == pytest.approx(metrics["median_translation_error"])

@@ -211,3 +211,12 @@ def test_cambridge_nonunit_quaternions_reported(shared_data):
     assert set(table.extra) == {"scene", "split", "seq"} and len(table.extra["seq"]) == len(table)
     assert len(table.select(np.arange(3))) == 3
     assert np.allclose(np.linalg.norm(table.q, axis=1), 1.0, atol=1e-12)
+
+
+def test_write_poses_refuses_a_confidence_of_another_length(tmp_path):
+    from transcamp.posefile import Confidence
+
+    conf = Confidence(np.array([1]), np.array([2]), np.array([0.5]), ["absolute"], np.array([True]))
+    with pytest.raises(TransCampError, match="2 names but 1 confidences"):
+        write_poses(tmp_path / "p.txt", ["a", "b"], np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 3)),
+                    confidence=conf)

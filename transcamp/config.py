@@ -107,6 +107,7 @@ DEFAULTS: dict[str, Any] = {
         "anchor_translation": "start",  # start | regressed: the centre corrects the start, or is regressed
         "correction_scale": 1.0,        # anchored prediction: p + s * correction (prediction only)
         "correction_threshold": 0.0,    # anchored prediction: corrections soft-thresholded by their shift
+        "correction_gate": "none",      # none | learned: each node gates its correction, start + g * correction
     },
     "loss": {
         "alpha": 1.0,
@@ -174,6 +175,19 @@ DEFAULTS: dict[str, Any] = {
         "ransac_iterations": 10000,
         "seed": 0,
     },
+    # the per-frame confidence of a pose (transcamp/confidence.py): ``ok`` when a refined pose has at least
+    # min_inliers PnP inliers at min_inlier_ratio of its 2D-3D matches (a frame the refinement rejected, path
+    # prior, never), or an unrefined pose min_window_matches verified matches with its window; `transcamp map`
+    # chooses the three on its validation split, holding the frames passed to `precision` within the level
+    # defaults: chosen on the pooled validation splits of fox, kitti_seq1, roof and bird (BENCHMARKS.md, "Confidence")
+    "confidence": {
+        "min_inliers": 40,
+        "min_inlier_ratio": 0.5,
+        "min_window_matches": 500,
+        "translation": None,        # level [world units]; null: the median distance of a training frame to its nearest
+        "rotation_deg": 5.0,        # ... and this rotation
+        "precision": 0.95,          # share of passed validation frames within the level
+    },
 }
 
 
@@ -226,8 +240,19 @@ MODEL_CHECKS: dict[str, tuple] = {
     "correction_scale": (lambda v: _number(v, 0.0, 1.0),
                          "in [0, 1] (0: the anchors' start alone, 1: the correction as trained)"),
     "correction_threshold": (_number, ">= 0 (normalised translation units; 0: off)"),
+    "correction_gate": _one_of("none", "learned"),
 }
 assert set(MODEL_CHECKS) == set(DEFAULTS["model"])
+# one check per key of the confidence section: (test, what a valid value is)
+CONFIDENCE_CHECKS: dict[str, tuple] = {
+    "min_inliers": (_integer, "an integer >= 0"),
+    "min_inlier_ratio": (lambda v: _number(v, 0.0, 1.0), "a number in [0, 1]"),
+    "min_window_matches": (_integer, "an integer >= 0"),
+    "translation": (lambda v: v is None or (_number(v) and v > 0), "null or a number > 0"),
+    "rotation_deg": (lambda v: _number(v) and v > 0, "a number > 0"),
+    "precision": (lambda v: _number(v, 0.0, 1.0), "a number in [0, 1]"),
+}
+assert set(CONFIDENCE_CHECKS) == set(DEFAULTS["confidence"])
 # ModelConfig's backbone fields: set in the backbone section, never in the model section
 BACKBONE_MODEL_KEYS = ("backbone", "backbone_weights", "freeze", "train_bn", "feature_dim")
 
@@ -611,4 +636,8 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
         need(isinstance(ref[key], bool), f"refine.{key}", f"expected true or false, got {ref[key]!r}")
     need(ref["window_adjust"] in ("rescued", "all", "none"), "refine.window_adjust",
          f"expected rescued, all or none, got {ref['window_adjust']!r}")
+    for key, value in cfg["confidence"].items():
+        need(key in CONFIDENCE_CHECKS, f"confidence.{key}", f"unknown key (known: {', '.join(CONFIDENCE_CHECKS)})")
+        test, valid = CONFIDENCE_CHECKS[key]
+        need(test(value), f"confidence.{key}", f"expected {valid}, got {value!r}")
 

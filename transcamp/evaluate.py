@@ -2,11 +2,15 @@
 
 Writes into ``--out`` (default ``RUN/eval-SPLIT``):
 
-* ``predictions.txt`` – poses file ``name tx ty tz qw qx qy qz`` (camera-to-world);
+* ``predictions.txt`` – poses file ``name tx ty tz qw qx qy qz`` (camera-to-world), each line ending
+  with the pose's confidence as ``localize`` writes it;
 * ``ground_truth.txt`` – the split's true poses, same format (so ``transcamp score`` re-scores);
 * ``metrics.json`` – the keys of ``transcamp score`` plus ``run``, ``variant``, ``split`` and
   ``graph`` (edges in the input graphs, edges surviving the graph transformer, frames without edges);
-* ``per_frame.csv`` – ``name, sequence, translation_error, rotation_error_deg, no_edge``;
+* ``per_frame.csv`` – ``name, sequence, translation_error, rotation_error_deg, no_edge`` (and ``gate``,
+  the share of its correction each frame took, for a model with ``model.correction_gate: learned``), the
+  refine columns below, then the confidence ``inliers, matches, inlier_ratio, path, ok``
+  (``posefile.Confidence``; empty: none);
 * ``cdf.png`` (paper Fig. 4), ``trajectory.png`` (top-down, ground truth vs prediction);
 * ``graph.png`` – one window's view graph before (``m_ij``) and after (final attention), for
   variants with graph-transformer layers (``--no-graph-plot`` skips it).
@@ -61,6 +65,7 @@ from transcamp.score import format_summary
 from transcamp.view import write_view
 
 SURVIVAL_SHARE = 0.5
+CONFIDENCE_COLUMNS = ("inliers", "matches", "inlier_ratio", "path", "ok")
 EVAL_FOLDER = OutputKind("an eval's outputs", folder=True, names=(
     "predictions.txt", "ground_truth.txt", "metrics.json", "per_frame.csv", "cdf.png", "trajectory.png", "graph.png",
     "predictions_raw.txt", "refine.csv", "view.html"))
@@ -234,7 +239,8 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     header = (f"transcamp eval: run {run_dir} (variant {run.variant}, step {run.step}), split {split} of "
               f"{ds.format} {ds.root}, windows of {run.window_size} frames with skip {skip}; "
               f"translation in {units}")
-    pred_path = write_poses(out / "predictions.txt", names, q, t, comment=header)
+    confidence = pred.confidence(run.config)
+    pred_path = write_poses(out / "predictions.txt", names, q, t, comment=header, confidence=confidence)
     q_gt = np.stack([f.q for f in frames])
     t_gt = np.stack([f.t for f in frames])
     gt_path = write_poses(out / "ground_truth.txt", names, q_gt, t_gt,
@@ -262,10 +268,16 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
     buffer = io.StringIO(newline="")
     writer = csv.writer(buffer)
     extra = ["raw_translation_error", "raw_rotation_error_deg", "refine_path"] if report is not None else []
-    writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"] + extra)
+    gate = extras.get("gate")
+    writer.writerow(["name", "sequence", "translation_error", "rotation_error_deg", "no_edge"]
+                    + (["gate"] if gate is not None else []) + extra + list(CONFIDENCE_COLUMNS))
     for k, (f, a, b, ne) in enumerate(zip(frames, te, re_deg, no_edge)):
         more = [repr(float(te_raw[k])), repr(float(re_raw[k])), report.results[k].path] if report else []
-        writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)] + more)
+        gated = [repr(float(gate[k]))] if gate is not None else []
+        c = confidence.fields(k)
+        writer.writerow([f.name, f.sequence, repr(float(a)), repr(float(b)), int(ne)] + gated + more +
+                        [c["inliers"], "" if c["matches"] is None else c["matches"],
+                         "" if c["ratio"] is None else repr(c["ratio"]), c["path"], int(c["ok"])])
     write_atomic_text(out / "per_frame.csv", buffer.getvalue())
     label = label or run.variant
     files = {"predictions": pred_path, "ground_truth": gt_path, "metrics": out / "metrics.json",

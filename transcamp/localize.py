@@ -22,7 +22,9 @@ Output: a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, the trainin
 with a ``#`` header naming the run, its engine (``pytorch`` or ``onnxruntime``), the input and
 the mode. A frame whose window gave it no verified match still gets a pose (the network
 regresses it from its image alone) and is flagged by a line ``# no-edges: NAME`` after the
-header, one per such frame (``grep '^# no-edges:'``).
+header, one per such frame (``grep '^# no-edges:'``). Each pose line ends with its confidence,
+``# inliers=I matches=M ratio=R path=P ok=0|1`` (``posefile.Confidence``, ``transcamp.confidence``):
+``ok=0`` flags a pose not to be trusted (``grep 'ok=0'``).
 
 ``--refine`` (docs/refine.md) refines the poses against a map of the run's training views, with
 the camera of ``--intrinsics`` or, without it, the training views' own camera for images of their
@@ -57,7 +59,7 @@ from transcamp.graph.features import FeatureSettings, FeatureThread
 from transcamp.graph.prepare import graph_settings
 from transcamp.io import OutputKind, check_output, files_of
 from transcamp.localizer import ENGINES, Localizer, check_intrinsics, frame_name, query_frames, training_camera
-from transcamp.posefile import POSES_FILE, write_poses
+from transcamp.posefile import POSES_FILE, Confidence, write_poses
 from transcamp.refine import format_report
 from transcamp.refine.pipeline import REPORT_COLUMNS
 from transcamp.runs import RUN_FILES, run_folder
@@ -85,6 +87,7 @@ class LocalizeResult:
     t_raw: np.ndarray | None = None
     windows: list | None = None     # the windows predicted (indices into names)
     engine: str = ""                # what predicted them (predict.Engine.name)
+    confidence: Confidence | None = None  # each pose's (Prediction.confidence)
 
 
 def is_video(path: Path) -> bool:
@@ -316,6 +319,7 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
     q, t, report, shrink = pred.q, pred.t, pred.report, loc.correction
     names = [f.name for f in frames]
     no_edge = np.asarray(pred.extras["no_edge"], bool) if pred.graph else np.zeros(len(frames), bool)
+    confidence = pred.confidence(run.config)
     mode = "sequential" if sequential else "unordered"
     header = [f"transcamp localize: run {run.run_dir} (variant {run.variant}, step {run.step}, engine "
               f"{loc.engine.name})",
@@ -325,7 +329,9 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
                f"{shrink['correction_threshold']:g}" if shrink else ""),
               f"frames without a verified match in their window: {int(no_edge.sum())} "
               f"(listed as '# {NO_EDGES_PREFIX} NAME')" if pred.graph else
-              f"variant {run.variant}: no view graph (every image regressed alone)"]
+              f"variant {run.variant}: no view graph (every image regressed alone)",
+              f"poses not to be trusted: {int((~confidence.ok).sum())} of {len(frames)} (ok=0 at the end of "
+              "their line)"]
     header += [f"{NO_EDGES_PREFIX} {n}" for n, flag in zip(names, no_edge) if flag]
     if report is not None:
         raw_path, csv_path = refine_outputs(out)
@@ -334,9 +340,9 @@ def localize(checkpoint: str | Path, images: str | Path, out: str | Path, sequen
         report.write_csv(csv_path)
         header += [f"{format_report(report.summary())}", f"network poses in {raw.name}, per-frame report in "
                    f"{csv_path.name}"]
-    out = write_poses(out, names, q, t, comment="\n".join(header))
+    out = write_poses(out, names, q, t, comment="\n".join(header), confidence=confidence)
     return LocalizeResult(out, names, q, t, no_edge, run.variant, mode, window, report, pred.q_raw, pred.t_raw,
-                          pred.windows, loc.engine.name)
+                          pred.windows, loc.engine.name, confidence)
 
 
 def read_engine(path: str | Path) -> str | None:
@@ -410,6 +416,10 @@ def run(args: argparse.Namespace) -> int:
     flagged = int(result.no_edge.sum())
     print(f"transcamp localize: {len(result.names)} poses ({result.mode} windows of {result.window}, "
           f"variant {result.variant}) written to {result.out}")
+    untrusted = int((~result.confidence.ok).sum())
+    if untrusted:
+        print(f"transcamp localize: {untrusted} of {len(result.names)} pose(s) not to be trusted (ok=0 in "
+              f"{result.out.name})", file=sys.stderr)
     if flagged:
         print(f"transcamp localize: warning: {flagged} frame(s) had no verified match in their window "
               f"(flagged '# {NO_EDGES_PREFIX}' in {result.out.name})", file=sys.stderr)

@@ -29,6 +29,7 @@ import numpy as np
 
 from transcamp.anchors import query_anchors
 from transcamp.cliargs import RefineRequest
+from transcamp.confidence import assess, rule_of
 from transcamp.datasets import Frame
 from transcamp.embeddings import BackboneEncoder, embed
 from transcamp.errors import TransCampError
@@ -36,6 +37,7 @@ from transcamp.exported import network_path, prediction_device, read_exported_ru
 from transcamp.graph.cache import prefetch_features, window_pairs
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache
 from transcamp.hardware import resolve_device
+from transcamp.posefile import Confidence
 from transcamp.predict import Engine, TorchEngine, WindowPlan, plan_windows, predict_windows
 from transcamp.refine.runs import check_refine, refine_run_predictions, run_settings
 from transcamp.runs import Run, load_run, run_folder
@@ -140,6 +142,12 @@ class Prediction:
     def windows(self) -> list[list[int]]:
         return self.plan.windows
 
+    def confidence(self, cfg: dict) -> Confidence:
+        """Each pose's confidence by the rule of config ``cfg`` (``confidence.assess``): what localize,
+        eval and serve report for the same frames."""
+        window_matches = self.extras["inliers"] if self.graph else np.zeros(len(self.q), np.int64)
+        return assess(window_matches, None if self.report is None else self.report.results, rule_of(cfg))
+
 
 @dataclass
 class Localization:
@@ -150,7 +158,8 @@ class Localization:
     ``inliers [M]``: its refinement's PnP inliers where refined, else its verified matches with
     the other frames of its window; ``paths``: the refinement path of each frame (None without a
     refinement); ``windows``: the names of the window each pose was predicted in; ``timings``:
-    seconds per stage; ``engine``: what predicted them.
+    seconds per stage; ``engine``: what predicted them; ``confidence``: each pose's
+    (:meth:`Prediction.confidence`).
     """
 
     names: list[str]
@@ -162,6 +171,7 @@ class Localization:
     windows: list[list[str]]
     timings: dict
     engine: str
+    confidence: Confidence | None = None
 
 
 class Localizer:
@@ -360,13 +370,8 @@ class Localizer:
             frames = query_frames(paths, folder, sequential, K, distortion)
             pred = self.predict(frames, Path(tmp) / "cache", window, skip, unordered=not sequential, persist=False)
         no_edge = np.asarray(pred.extras["no_edge"], bool) if pred.graph else np.zeros(len(frames), bool)
-        inliers = np.asarray(pred.extras["inliers"], np.int64).copy()
-        paths_taken: list[str | None] = [None] * len(frames)
-        if pred.report is not None:
-            for k, r in enumerate(pred.report.results):
-                paths_taken[k] = r.path
-                if r.path != "prior":
-                    inliers[k] = int(r.inliers)
+        confidence = pred.confidence(self.run.config)
+        paths_taken = list(confidence.paths) if pred.report is not None else [None] * len(frames)
         owner = {w[pos]: [names[i] for i in w] for w, kept in zip(pred.plan.windows, pred.plan.keep) for pos in kept}
-        return Localization(names, pred.q, pred.t, no_edge, inliers, paths_taken, [owner[i] for i in range(len(names))],
-                            pred.timings, self.engine.name)
+        return Localization(names, pred.q, pred.t, no_edge, confidence.inliers, paths_taken,
+                            [owner[i] for i in range(len(names))], pred.timings, self.engine.name, confidence)

@@ -10,7 +10,8 @@
    a regressed centre, the two-view threshold): each candidate trains at a reduced budget on the rest of
    the training frames (``RUN/candidates/PRESET``, a run folder each) and predicts the validation frames
    at each correction scale (:data:`SCALES`); what needs no training is chosen on those predictions:
-   the correction scale, then the refinement's threshold (:data:`REFINE_TRIALS`) and whether to refine.
+   the correction scale, then the refinement's threshold (:data:`REFINE_TRIALS`) and whether to refine,
+   then the thresholds of the per-frame confidence (:func:`calibrate_confidence`).
    The rule: the smallest sum of the two validation medians, each relative to the smallest among the
    rows compared (:func:`relative_scores`).
 4. The chosen preset trains at the full budget on all training frames, in ``RUN`` itself (a run folder
@@ -29,6 +30,7 @@ final run; ``RUN/map.json`` holds the request, and a rerun with other settings i
 from __future__ import annotations
 
 import argparse
+import csv
 import importlib
 import json
 import math
@@ -41,6 +43,7 @@ from pathlib import Path
 from transcamp.bench.records import bench_run, config_differences
 from transcamp.bench.report import choice_text, every_nth
 from transcamp.cliargs import RefineRequest
+from transcamp.confidence import THRESHOLDS, calibrate, nearest_distance, rule_of
 from transcamp.config import cache_root, load_config, preset_names, uses_anchors
 from transcamp.datasets import FORMATS, load_section
 from transcamp.errors import TransCampError
@@ -320,6 +323,35 @@ def choose_refine(candidate: dict, row: dict, plan_: Plan) -> dict:
     return {"possible": True, "rows": rows, "chosen": chosen, "network_score": round(scores[0], 4), "note": note}
 
 
+def calibrate_confidence(candidate: dict, row: dict, refine: dict, plan_: Plan) -> dict:
+    """The confidence thresholds chosen (``confidence.calibrate``) on the validation frames of the chosen
+    candidate's predictions at the chosen scale, the network's (for ``min_window_matches``) and, where
+    refinement was chosen, the refined ones, at the level of the config's ``confidence`` section
+    (translation null: the median nearest distance between validation-training frames)."""
+    cfg = plan_.candidate_config(candidate["preset"])
+    rule = rule_of(cfg)
+    scale = row["correction_scale"]
+    own = float(cfg["model"]["correction_scale"]) if _anchored(cfg) else None
+    tags = ["test" if scale == own else _tag(scale)]
+    if refine.get("chosen"):
+        tags.append(f"{_tag(scale)}-refine{REFINE_TRIALS.index(refine['chosen']['refine'])}")
+    files = [Path(candidate["run"]) / f"eval-{tag}" / "per_frame.csv" for tag in tags]
+    rows = []
+    for path in files:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows += list(csv.DictReader(fh))
+    if not rows or any("ok" not in r for r in rows):
+        return {**{k: rule[k] for k in THRESHOLDS}, "validation": [str(f) for f in files],
+                "note": "no confidence columns in the validation predictions: the config's thresholds kept"}
+    rows = [{**r, "ratio": float(r["inlier_ratio"]) if r["inlier_ratio"] else math.nan} for r in rows]
+    level = rule["translation"]
+    if level is None:
+        level = nearest_distance([f.t for f in load_section(cfg["data"]).split("train")])
+    return {**calibrate(rows, rule, level, rule["rotation_deg"]), "validation": [str(f) for f in files],
+            "rule": f"thresholds passing the most validation frames with {rule['precision']:g} of them within "
+                    "the level (confidence.calibrate)"}
+
+
 # --------------------------------------------------------------------------- the whole command
 
 
@@ -378,6 +410,8 @@ def make_localizer(request: MapRequest, out: str | Path, device: str = "auto", p
         sets.append(_set("model.correction_scale", row["correction_scale"]))
     chosen_refine = (refine["chosen"] or {}).get("refine") or {}
     sets += [_set(f"refine.{k}", v) for k, v in chosen_refine.items()]
+    confidence = calibrate_confidence(best, row, refine, plan_)
+    sets += [_set(f"confidence.{k}", confidence[k]) for k in THRESHOLDS]
     cfg = plan_.config(best["preset"], sets)
     final_seconds = _train_final(cfg, out, progress)
     if plan_.frames["intrinsics"]:
@@ -398,6 +432,7 @@ def make_localizer(request: MapRequest, out: str | Path, device: str = "auto", p
                 "rows compared; refine when a refinement setting scores below the network's poses alone",
         "candidates": candidates,
         "refine": refine,
+        "confidence": confidence,
         "choice": {"preset": best["preset"], "correction_scale": row["correction_scale"],
                    "refine": refine["chosen"] is not None, "refine_settings": chosen_refine},
         "run": {"folder": str(out), "steps": plan_.full_steps, "train_frames": plan_.frames["train"]},

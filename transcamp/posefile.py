@@ -1,5 +1,9 @@
 """Poses files: ``name tx ty tz qw qx qy qz`` per line (camera-to-world, w-first), ``#`` comments.
 
+A poses file that ``localize`` or ``eval`` wrote carries each pose's confidence as a trailing comment,
+``... qz  # inliers=I matches=M ratio=R path=P ok=0|1`` (:class:`Confidence`): the 8 columns stay
+readable by any reader that skips ``#`` comments, and :func:`read_poses` reads it back.
+
 Also reads the pose-only CSV tables of ``shared/data/poses_only`` (``read_pose_csv``), and any
 whitespace table of one pose per line whose columns are named (:func:`read_columns`, which the
 peer formats of :mod:`transcamp.formats` use). :class:`TableBuilder` turns the values of every
@@ -43,6 +47,74 @@ _T_COLUMNS = ("tx", "ty", "tz")
 _Q_COLUMNS = ("qw", "qx", "qy", "qz")
 CSV_COLUMNS = ("scene", "split", "seq", "img_path", "t1", "t2", "t3", "q1", "q2", "q3", "q4")
 _MAX_LISTED = 10
+CONFIDENCE_KEYS = ("inliers", "matches", "ratio", "path", "ok")
+CONFIDENCE_HEADER = ("after each pose: inliers=I matches=M ratio=R path=P ok=0|1 (its confidence; '-': none; "
+                     "ok=0: not to be trusted)")
+
+
+@dataclass
+class Confidence:
+    """Per-frame confidence of poses (``confidence.assess`` computes it, ``confidence.passes`` its flag).
+
+    ``inliers [M]``: the refinement's PnP inliers where it posed the frame, else the frame's verified
+    matches with the other frames of its window; ``matches [M]``: its 2D-3D matches (-1: not refined);
+    ``ratio [M]``: inliers / matches (nan: not refined); ``paths``: the refinement path (``network``:
+    no refinement); ``ok [M]``: the pose is trusted.
+    """
+
+    inliers: np.ndarray
+    matches: np.ndarray
+    ratio: np.ndarray
+    paths: list[str]
+    ok: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def select(self, rows) -> "Confidence":
+        rows = np.arange(len(self))[np.asarray(rows)] if len(self) else np.zeros(0, dtype=int)
+        return Confidence(self.inliers[rows], self.matches[rows], self.ratio[rows], [self.paths[i] for i in rows],
+                          self.ok[rows])
+
+    def fields(self, i: int) -> dict:
+        """Row ``i`` as plain values (``matches`` None, ``ratio`` None where not refined)."""
+        m, r = int(self.matches[i]), float(self.ratio[i])
+        return {"inliers": int(self.inliers[i]), "matches": None if m < 0 else m,
+                "ratio": None if math.isnan(r) else r, "path": self.paths[i], "ok": bool(self.ok[i])}
+
+    def comment(self, i: int) -> str:
+        """Row ``i`` as the trailing comment of a poses file (without the ``#``)."""
+        f = self.fields(i)
+        ratio = "-" if f["ratio"] is None else f"{f['ratio']:.4g}"
+        return (f"inliers={f['inliers']} matches={'-' if f['matches'] is None else f['matches']} ratio={ratio} "
+                f"path={f['path']} ok={int(f['ok'])}")
+
+    @classmethod
+    def of_fields(cls, rows: list[dict]) -> "Confidence":
+        """From :meth:`fields` rows."""
+        return cls(np.array([r["inliers"] for r in rows], np.int64),
+                   np.array([-1 if r["matches"] is None else r["matches"] for r in rows], np.int64),
+                   np.array([np.nan if r["ratio"] is None else r["ratio"] for r in rows], np.float64),
+                   [r["path"] for r in rows], np.array([r["ok"] for r in rows], bool))
+
+
+def parse_confidence(text: str, where: str) -> dict | None:
+    """A trailing comment's confidence (:meth:`Confidence.fields`), None where it holds none; ``where``
+    (``FILE:LINE``) names a malformed one."""
+    found = dict(tok.split("=", 1) for tok in text.split() if "=" in tok)
+    if not set(CONFIDENCE_KEYS) <= set(found):
+        return None
+    try:
+        inliers, ok = int(found["inliers"]), int(found["ok"])
+        matches = None if found["matches"] == "-" else int(found["matches"])
+        ratio = None if found["ratio"] == "-" else float(found["ratio"])
+        ratio = inliers / matches if matches else ratio  # (exact: the file rounds it)
+    except ValueError:
+        raise TransCampError(f"{where}: malformed confidence {text.strip()!r}: expected integers inliers and matches, "
+                             "a number ratio ('-' for none) and ok=0 or 1") from None
+    if ok not in (0, 1) or inliers < 0:
+        raise TransCampError(f"{where}: malformed confidence {text.strip()!r}: ok must be 0 or 1, inliers >= 0")
+    return {"inliers": inliers, "matches": matches, "ratio": ratio, "path": found["path"], "ok": bool(ok)}
 
 
 @dataclass
@@ -51,7 +123,8 @@ class PoseTable:
 
     ``q [M,4]`` is unit, w-first with ``w >= 0``; ``t [M,3]``. ``lines`` holds the 1-based source
     line of each row (for messages), ``normalized_lines`` the lines whose quaternion was not unit,
-    ``extra`` any further per-row columns (the CSV's scene, split, seq).
+    ``extra`` any further per-row columns (the CSV's scene, split, seq), ``confidence`` each pose's
+    (:class:`Confidence`) where the file carries it.
     """
 
     names: list[str]
@@ -62,6 +135,7 @@ class PoseTable:
     normalized_lines: list[int] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, list[str]] = field(default_factory=dict)
+    confidence: Confidence | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -86,6 +160,7 @@ class PoseTable:
             normalized_lines=list(self.normalized_lines),
             warnings=list(self.warnings),
             extra={k: [v[i] for i in rows] for k, v in self.extra.items()},
+            confidence=None if self.confidence is None else self.confidence.select(rows),
         )
 
 
@@ -207,13 +282,15 @@ def read_text(path) -> tuple[Path, str]:
 
 
 def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD,
-                 repeat_key: Callable[[str], object] | None = None) -> PoseTable:
+                 repeat_key: Callable[[str], object] | None = None,
+                 comments: dict[int, str] | None = None) -> PoseTable:
     """Read a whitespace table of one pose per line whose columns ``fields`` names.
 
     The first column is the frame name; ``tx ty tz`` and ``qw qx qy qz`` may stand in any order
     (``"timestamp tx ty tz qx qy qz qw"`` reads a w-last file); other named columns must be
     present and are ignored. Blank lines and ``#`` comments (whole line, or from a ``#`` token
-    to the end) are skipped. ``repeat_key``: see :class:`TableBuilder`.
+    to the end) are skipped; ``comments``, where given, receives each pose line's trailing comment by line.
+    ``repeat_key``: see :class:`TableBuilder`.
     """
     columns = fields.split()
     t_cols = [columns.index(c) for c in _T_COLUMNS]
@@ -225,6 +302,8 @@ def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD,
         tokens = raw.split()
         for k, tok in enumerate(tokens):
             if tok.startswith("#"):
+                if k and comments is not None:
+                    comments[lineno] = " ".join(tokens[k:])[1:]
                 tokens = tokens[:k]
                 break
         if not tokens:
@@ -238,20 +317,33 @@ def read_columns(path, fields: str, convention: str = CAMERA_TO_WORLD,
 def read_poses(path) -> PoseTable:
     """Read a poses file ``name tx ty tz qw qx qy qz`` (camera-to-world, w-first).
 
-    Blank lines and ``#`` comments (whole line, or from a ``#`` token to the end) are ignored.
+    Blank lines and ``#`` comments (whole line, or from a ``#`` token to the end) are ignored; a
+    trailing confidence comment (module doc) on every pose line gives the table its ``confidence``
+    (on some lines only: an error naming the first line without one).
     """
-    return read_columns(path, POSE_FIELDS)
+    comments: dict[int, str] = {}
+    table = read_columns(path, POSE_FIELDS, comments=comments)
+    found = {ln: parse_confidence(comments[ln], f"{table.source}:{ln}") for ln in table.lines if ln in comments}
+    found = {ln: f for ln, f in found.items() if f is not None}
+    if found:
+        missing = [ln for ln in table.lines if ln not in found]
+        if missing:
+            raise TransCampError(f"{table.source}:{missing[0]}: no confidence comment, while line {min(found)} has one "
+                                 "(give every pose its '# inliers=... ok=...' or none)")
+        table.confidence = Confidence.of_fields([found[ln] for ln in table.lines])
+    return table
 
 
 def _format_float(v: float) -> str:
     return repr(float(v))
 
 
-def write_poses(path, names, q, t, comment: str | None = None) -> Path:
+def write_poses(path, names, q, t, comment: str | None = None, confidence: Confidence | None = None) -> Path:
     """Write a poses file atomically; quaternions are stored unit with ``w >= 0``.
 
-    ``comment`` (may span lines) is written first as ``#`` lines. Values use Python's shortest
-    round-trip float representation, so reading the file back gives the same numbers.
+    ``comment`` (may span lines) is written first as ``#`` lines; ``confidence`` (one per pose) after
+    each pose as a trailing comment (module doc). Values use Python's shortest round-trip float
+    representation, so reading the file back gives the same numbers.
     """
     path = Path(path)
     names = [str(n) for n in names]
@@ -259,6 +351,8 @@ def write_poses(path, names, q, t, comment: str | None = None) -> Path:
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3) if len(names) else np.zeros((0, 3))
     if len(q) != len(names) or len(t) != len(names):
         raise TransCampError(f"{path}: {len(names)} names but {len(q)} quaternions and {len(t)} translations")
+    if confidence is not None and len(confidence) != len(names):
+        raise TransCampError(f"{path}: {len(names)} names but {len(confidence)} confidences")
     for n in names:
         if not n or any(c.isspace() for c in n) or n.startswith("#"):
             raise TransCampError(f"{path}: frame name {n!r} cannot be written (empty, whitespace or '#')")
@@ -271,8 +365,11 @@ def write_poses(path, names, q, t, comment: str | None = None) -> Path:
     if comment:
         out += [f"# {ln}".rstrip() for ln in comment.splitlines()]
     out.append(f"# {POSE_FIELDS}  (camera-to-world, quaternion w-first)")
-    for n, qi, ti in zip(names, q, t):
-        out.append(" ".join([n] + [_format_float(v) for v in (*ti, *qi)]))
+    if confidence is not None:
+        out.append(f"# {CONFIDENCE_HEADER}")
+    for i, (n, qi, ti) in enumerate(zip(names, q, t)):
+        line = " ".join([n] + [_format_float(v) for v in (*ti, *qi)])
+        out.append(line if confidence is None else f"{line}  # {confidence.comment(i)}")
     return write_atomic_text(path, "\n".join(out) + "\n")
 
 

@@ -48,7 +48,8 @@ def test_eval_refine_keeps_raw_and_refined_poses(run_dir, tmp_path):
     prior = [i for i, r in enumerate(rows) if r["path"] == "prior"]
     np.testing.assert_allclose(res.t[prior], res.t_raw[prior], atol=0)  # rejected: the prior, unchanged
     header = (out / "per_frame.csv").read_text().splitlines()[0]
-    assert header.endswith("raw_translation_error,raw_rotation_error_deg,refine_path")
+    assert header.endswith("raw_translation_error,raw_rotation_error_deg,refine_path,inliers,matches,inlier_ratio,"
+                           "path,ok")
 
 
 def test_eval_refine_set_overrides_the_runs_settings(run_dir, tmp_path):

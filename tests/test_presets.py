@@ -53,6 +53,10 @@ def git_before(path: str) -> str:
     return done.stdout
 
 
+# model keys added after the presets: their defaults keep the behaviour of before (e.g. no gate)
+MODEL_KEYS_ADDED_SINCE = ("correction_gate",)
+
+
 @pytest.fixture(scope="module")
 def before(tmp_path_factory) -> types.SimpleNamespace:
     """The config loader before the presets (its config.py and packaged configs) and ModelConfig's defaults."""
@@ -68,6 +72,7 @@ def before(tmp_path_factory) -> types.SimpleNamespace:
     tree = ast.parse(git_before("transcamp/model/network.py"))
     cls = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "ModelConfig")
     defaults = {n.target.id: ast.literal_eval(n.value) for n in cls.body if isinstance(n, ast.AnnAssign) and n.value}
+    defaults.update({k: DEFAULTS["model"][k] for k in MODEL_KEYS_ADDED_SINCE})
     return types.SimpleNamespace(load_config=module.load_config, model_defaults=defaults, folder=folder)
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from transcamp.bench.refine_speed import format_refine, measure_refine
-from transcamp.cliargs import default_shared_data
+from transcamp.cliargs import default_capture_data
 from transcamp.config import parse_override
 
 
@@ -48,7 +48,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             for round_ in range(args.rounds):
                 for variant in args.variants.split(","):
-                    r = measure_refine(capture, args.data or default_shared_data(), Path(tmp) / "cache",
+                    r = measure_refine(capture, args.data or default_capture_data(), Path(tmp) / "cache",
                                        args.repeats, progress=False, refine_overrides=overrides(variant))
                     results.setdefault(capture, {}).setdefault(variant, []).append(r)
                     print(f"[{capture} {variant} round {round_ + 1}] {format_refine(r)}", flush=True)

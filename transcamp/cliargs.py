@@ -20,15 +20,15 @@ def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
     return w, h
 
 
-def default_shared_data() -> Path:
-    """The real captures, ``../shared/data`` beside the checkout (or the working directory)."""
-    for cand in (
-        Path.cwd() / ".." / "shared" / "data",
-        Path(__file__).resolve().parents[2] / "shared" / "data",
-    ):
+def default_capture_data() -> Path:
+    """Where the benchmark captures are: ``data/`` in the working directory (where
+    ``scripts/get_data.sh`` puts them), else a ``shared/data`` folder beside the checkout."""
+    candidates = (Path.cwd() / "data", Path.cwd() / ".." / "shared" / "data",
+                  Path(__file__).resolve().parents[2] / "shared" / "data")
+    for cand in candidates:
         if (cand / "fox").exists() or (cand / "kitti_seq1").exists():
             return cand.resolve()
-    return Path.cwd() / ".." / "shared" / "data"
+    return candidates[0]
 
 
 def add_refine_arguments(parser, help_text: str) -> None:

@@ -38,7 +38,7 @@ from transcamp.bench.captures import CaptureSpec, load_spec, packaged_names, tra
 from transcamp.bench.jobs import resolve_jobs, run_all
 from transcamp.bench.records import bench_run, check_run_dir, reused_record
 from transcamp.bench.report import aggregate, write_markdown
-from transcamp.cliargs import default_shared_data
+from transcamp.cliargs import default_capture_data
 from transcamp.config import VARIANTS, needs_graph
 from transcamp.data import load_parts
 from transcamp.errors import TransCampError
@@ -131,7 +131,7 @@ def command_line(args: argparse.Namespace, captures: list[str], variants: list[s
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--data", type=Path, default=None, help="folder holding the captures (default ../shared/data)"
+        "--data", type=Path, default=None, help="folder of the captures (default: data/, else ../shared/data)"
     )
     parser.add_argument(
         "--out", type=Path, default=Path("bench_accuracy"), help="output folder (default bench_accuracy)"
@@ -265,8 +265,8 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
 
     root = Path(spec.root) if Path(spec.root).is_absolute() else data / spec.root
     if not root.is_dir():
-        raise TransCampError(f"{spec.path}: root: no folder {root} (the shared captures live in ../shared/data; "
-                             "see --data)")
+        raise TransCampError(f"{spec.path}: root: no folder {root} (scripts/get_data.sh fetches the captures into "
+                             "data/; see --data)")
     if args.validation and spec.validation_every is None:
         raise TransCampError(f"--validation: {spec.path} has no validation rule (validation: {{every: K}})")
     user_sets = _capture_sets(args.overrides, capture, names)
@@ -441,7 +441,7 @@ def run(args: argparse.Namespace) -> int:
         raise TransCampError(f"--jobs must be positive, got {args.jobs}")
     jobs = resolve_jobs(args.jobs, args.threads, args.device)
     torch.set_num_threads(args.threads)
-    data = (args.data or default_shared_data()).resolve()
+    data = (args.data or default_capture_data()).resolve()
     out = args.out.resolve()
     cache = (args.cache or out / "cache").resolve()
     out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ A spec names::
 
     name: fox                     # how tables, --set fox:KEY=V and output folders call it
     format: nerf                  # a dataset format of `transcamp info`
-    root: fox                     # under --data (default ../shared/data), or an absolute path
+    root: fox                     # under --data (default data/, else ../shared/data), or an absolute path
     scene: null                   # for formats with scenes
     split: {every: 4}             # or: official | {test_sequences: [seq-03, ...]}
     config: fox                   # base training config (packaged name or path)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transcamp.cliargs import default_shared_data
+from transcamp.cliargs import default_capture_data
 from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS, extract, load_gray
 from transcamp.graph.matching import match_pair
@@ -136,7 +136,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    data = args.data or default_shared_data()
+    data = args.data or default_capture_data()
     if not data.exists():
         raise TransCampError(f"--data {data}: folder not found")
     if args.frames < 2:

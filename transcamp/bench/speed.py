@@ -58,7 +58,7 @@ import torch
 
 from transcamp.batch import to_tensors
 from transcamp.bench.refine_speed import format_refine, measure_refine
-from transcamp.cliargs import default_shared_data, parse_size
+from transcamp.cliargs import default_capture_data, parse_size
 from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
@@ -451,7 +451,7 @@ def bench(windows: list[int], repeats: int = 3, device: str = "auto", size: tupl
                 "value": fps, "limit": FPS_TARGET, "met": bool(fps >= FPS_TARGET),
                 "definition": "transcamp localize as a whole process (median over repeats, the slower mode), frames/s"}
         if refine_capture:
-            result["refine"] = measure_refine(refine_capture, data or default_shared_data(), Path(tmp) / "cache",
+            result["refine"] = measure_refine(refine_capture, data or default_capture_data(), Path(tmp) / "cache",
                                               repeats, refine_frames, progress=progress)
             result["targets"]["refine_ms_per_frame"] = result["refine"]["target"]
     return result
@@ -537,7 +537,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "none: skip)")
     parser.add_argument("--refine-frames", type=int, default=0, metavar="Q",
                         help="refine at most Q test frames of the capture (default: all)")
-    parser.add_argument("--data", type=Path, default=None, help="folder holding the captures (default ../shared/data)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="folder of the captures (default: data/, else ../shared/data)")
     parser.add_argument("--size", default="341x256", help="image size WxH (default 341x256, the paper's)")
     parser.add_argument("--backbone", default="efficientnet_lite0", help="backbone (default efficientnet_lite0)")
     parser.add_argument("--features", default="sift", choices=("sift", "orb"))

@@ -128,3 +128,19 @@ def test_refine_of_images_of_another_size_is_one_line_and_a_clean_exit(run_dir, 
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 2, proc.stderr
     _one_error_line(proc.stderr, "--refine needs --intrinsics for image", "300x200")
+
+
+def test_localize_follows_the_runs_refine_choice(tmp_path_factory, synth_scene, query_folder, tmp_path, capsys):
+    """A run that chose refinement (``localize.refine``, set by `transcamp map`) is refined without
+    ``--refine``, and says so; ``--no-refine`` gives the network's poses."""
+    run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", "localize.refine=true", label="refining")
+    args = ["localize", "--checkpoint", str(run_dir), "--images", str(query_folder), "--quiet", "--device", "cpu"]
+    assert cli.main([*args, "--out", str(tmp_path / "chosen.txt")]) == 0
+    assert "as the run chose" in capsys.readouterr().err
+    assert (tmp_path / "chosen_refine.csv").is_file() and (tmp_path / "chosen_raw.txt").is_file()
+    assert cli.main([*args, "--out", str(tmp_path / "plain.txt"), "--no-refine"]) == 0
+    assert not (tmp_path / "plain_refine.csv").exists()
+    plain, raw = read_poses(tmp_path / "plain.txt"), read_poses(tmp_path / "chosen_raw.txt")
+    np.testing.assert_allclose(plain.t, raw.t, atol=1e-4)  # (the plain run predicts from the ONNX export)
+    assert cli.main([*args, "--out", str(tmp_path / "x.txt"), "--no-refine", "--refine"]) == 2
+    assert "--no-refine" in capsys.readouterr().err

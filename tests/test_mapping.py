@@ -73,6 +73,7 @@ def test_map_chooses_on_validation_and_writes_a_localizer(mapped, synth_scene, t
     assert run_folder(out) == out and final["train"]["steps"] == 4 and final["data"]["holdout_sequences"] is None
     assert final == load_config(choice["config"])
     assert final["model"]["correction_scale"] == (1.0 if best["correction_scale"] is None else best["correction_scale"])
+    assert final["localize"]["refine"] is bool(choice["choice"]["refine"])  # localize follows the choice
     lines = printed.strip().splitlines()
     assert len(lines) <= 10 and lines[-2].startswith("chosen: ") and "2 full trainings (at most 2)" in lines[1]
     assert choice["command"].startswith("transcamp map ") and "--steps 4" in choice["command"]

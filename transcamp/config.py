@@ -49,6 +49,9 @@ DEFAULTS: dict[str, Any] = {
         "holdout_sequences": None,  # validation: these training sequences are the "test" split
     },
     "cache": {"dir": None},
+    # what `transcamp localize` does without being told: refine (`transcamp map` sets it where refinement
+    # beat the network's poses on its validation split; `localize --no-refine` overrides it)
+    "localize": {"refine": False},
     "backbone": {
         "name": "efficientnet_lite0",
         "weights": "imagenet",
@@ -194,7 +197,8 @@ DEFAULTS: dict[str, Any] = {
 DATA_KEYS = set(DEFAULTS["data"])
 
 BOOLEAN_KEYS = (("backbone", "train_bn"), ("graph", "unordered"), ("graph", "use_intrinsics"), ("graph", "two_view"),
-                ("optim", "nesterov"), ("train", "amp"), ("train", "amp_cpu"))
+                ("optim", "nesterov"), ("train", "amp"), ("train", "amp_cpu"),
+                ("localize", "refine"))
 
 
 def _integer(value: Any, low: int = 0) -> bool:

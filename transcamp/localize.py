@@ -395,11 +395,29 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default auto)")
     parser.add_argument("--engine", default="auto", choices=ENGINES,
                         help="auto: ONNX Runtime from the run's cached export where it can, else PyTorch (default)")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="do not refine, even where the run chose to (localize.refine, set by `transcamp map`)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def run_refines(checkpoint, refine: RefineRequest | None, no_refine: bool) -> RefineRequest | None:
+    """What localize refines with: ``--refine``/``--refine-set``, else the run's own choice
+    (``localize.refine``, which ``transcamp map`` sets where refinement won on validation), said on
+    stderr; ``--no-refine``: never."""
+    if no_refine:
+        if refine is not None:
+            raise TransCampError("--no-refine: not with --refine or --refine-set")
+        return None
+    if refine is None and ((read_run_config(run_folder(checkpoint, "--checkpoint")) or {}).get("localize")
+                           or {}).get("refine"):
+        print("transcamp localize: refining, as the run chose on its validation split (localize.refine; "
+              "--no-refine gives the network's poses)", file=sys.stderr)
+        return RefineRequest()
+    return refine
+
+
 def run(args: argparse.Namespace) -> int:
-    refine = refine_request(args)
+    refine = run_refines(args.checkpoint, refine_request(args), args.no_refine)
     read_intrinsics(args.intrinsics)  # (checked before the early features' thread starts)
     check_outputs(args.out, args.checkpoint, args.images, args.intrinsics, refine, args.force)
     early = early_features(args.checkpoint, args.images, args.every, args.glob)

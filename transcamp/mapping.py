@@ -410,6 +410,7 @@ def make_localizer(request: MapRequest, out: str | Path, device: str = "auto", p
         sets.append(_set("model.correction_scale", row["correction_scale"]))
     chosen_refine = (refine["chosen"] or {}).get("refine") or {}
     sets += [_set(f"refine.{k}", v) for k, v in chosen_refine.items()]
+    sets += ["localize.refine=true"] if refine["chosen"] else []
     confidence = calibrate_confidence(best, row, refine, plan_)
     sets += [_set(f"confidence.{k}", confidence[k]) for k in THRESHOLDS]
     cfg = plan_.config(best["preset"], sets)

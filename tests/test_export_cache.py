@@ -291,3 +291,33 @@ def test_a_sidecar_is_checked_before_any_file_is_trusted(tmp_path):
         tamper()
         with pytest.raises(rt.StaleCache, match=message):
             rt.read_cached(side, "k")
+
+
+def test_a_reader_waits_for_an_export_another_process_is_writing(tmp_path):
+    """An export whose sidecar is not written yet, while its writer holds the entry's lock, is waited
+    for, not deleted as damaged: two processes on a fresh cache once deleted each other's exports."""
+    import subprocess
+    import sys
+    import time
+
+    from transcamp.model import build_backbone
+
+    name = "efficientnet_lite0"
+    rt.load_runtime_backbone(name, "imagenet", "onnxruntime", lambda: build_backbone(name, "imagenet"), folder=tmp_path)
+    (path,) = tmp_path.glob("*.onnx")
+    sidecar = path.with_suffix(".json")
+    kept = sidecar.read_bytes()
+    reader = ("import sys; from transcamp.model import runtime as rt\n"
+              "def build(): sys.exit('rebuilt')\n"
+              f"rt.load_runtime_backbone({name!r}, 'imagenet', 'onnxruntime', build, folder={str(tmp_path)!r})\n"
+              "print('read')\n")
+    with rt.entry_lock(sidecar):  # a writer between its ONNX file and its sidecar
+        sidecar.unlink()
+        proc = subprocess.Popen([sys.executable, "-c", reader], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        time.sleep(2.0)
+        assert proc.poll() is None  # waiting for the lock
+        sidecar.write_bytes(kept)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and out.strip() == "read", err
+    assert "deleted" not in err and path.is_file()

@@ -48,6 +48,7 @@ from transcamp.model.runtime import (
     StaleCache,
     cache_folder,
     discard,
+    entry_lock,
     installed,
     onnx_session,
     read_cached,
@@ -252,10 +253,11 @@ def read_exported_run(run_dir: Path, cfg: dict) -> Run | None:
         cache_folder(path.parent)
     except TransCampError:
         return None  # (another user's folder: never read; the export in the PyTorch path says why)
-    try:
-        model = ExportedLocalizer(path, int((cfg.get("train") or {}).get("threads") or 1))
-    except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
-        discard(export_files(path), exc)
-        return None
+    with entry_lock(sidecar_path(path)):
+        try:
+            model = ExportedLocalizer(path, int((cfg.get("train") or {}).get("threads") or 1))
+        except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
+            discard(export_files(path), exc)
+            return None
     meta = model.meta
     return Run(Path(run_dir), model, cfg, [normalizer], meta["variant"], int(meta["step"]), int(meta["feature_dim"]))

@@ -36,8 +36,9 @@ import socket
 import sys
 import time
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -245,10 +246,11 @@ def load_runtime_backbone(name: str, weights: str, runtime: str, build: Callable
             warn_cache(f"{exc}; the backbone export is not cached")
             path = None
     if path is not None and path.is_file():
-        try:
-            return RuntimeBackbone(runtime, read_cached(path.with_suffix(".json"), path.stem)[path.name], threads)
-        except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
-            discard([path, path.with_suffix(".json")], exc)
+        with entry_lock(path.with_suffix(".json")):
+            try:
+                return RuntimeBackbone(runtime, read_cached(path.with_suffix(".json"), path.stem)[path.name], threads)
+            except Exception as exc:  # noqa: BLE001 - a cached export that fails its check or does not load is made again
+                discard([path, path.with_suffix(".json")], exc)
     backbone = build()  # (its errors, e.g. a bad weights file, are the user's: never a fallback to PyTorch)
     data = export_onnx_bytes(backbone)
     try:
@@ -283,14 +285,34 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+@contextmanager
+def entry_lock(sidecar: Path) -> Iterator[None]:
+    """Hold the lock of the cache entry ``sidecar`` names (``fcntl.flock`` on ``.<stem>.lock``
+    beside it, waiting for it) while its files are read, checked, deleted or written: a process
+    that reads an entry another is writing would otherwise find its files without their sidecar,
+    and delete them as damaged. (Without ``fcntl``, no lock.)"""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    fd = os.open(private_dir(sidecar.parent) / f".{sidecar.stem}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 def write_cached(sidecar: Path, key: str, files: dict[Path, bytes], **extra) -> None:
     """Write the cached artefacts ``files`` (private, atomically, beside ``sidecar``) and then,
-    last, ``sidecar``: the ``key`` they were made for and the sha256 of each (plus ``extra``)."""
-    private_dir(sidecar.parent)
-    for path, data in files.items():
-        write_atomic_bytes(path, data, private=True)
-    write_atomic_json(sidecar, {"key": key, "sha256": {Path(p).name: sha256_hex(d) for p, d in files.items()},
-                                **extra}, private=True)
+    last, ``sidecar``: the ``key`` they were made for and the sha256 of each (plus ``extra``),
+    all under the entry's lock (:func:`entry_lock`)."""
+    with entry_lock(sidecar):
+        for path, data in files.items():
+            write_atomic_bytes(path, data, private=True)
+        write_atomic_json(sidecar, {"key": key, "sha256": {Path(p).name: sha256_hex(d) for p, d in files.items()},
+                                    **extra}, private=True)
 
 
 def read_cached(sidecar: Path, key: str) -> dict[str, bytes]:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from transcamp.bench.captures import load_spec
+from transcamp.cliargs import default_capture_data
 from transcamp.config import load_config
 from transcamp.datasets import load_dataset
 from transcamp.graph.matching import RANSAC_METHODS, match_pair, mutual_ratio_matches
@@ -82,14 +83,16 @@ def capture_errors(name: str, data: Path, cache: Path, thresholds=(1.0, 2.0), st
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("captures", nargs="+", help="packaged capture specs (fox, roof, bird, kitti_seq1) or spec files")
-    ap.add_argument("--data", type=Path, default=Path("../shared/data"), help="folder of the captures")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="folder of the captures (default: data/, else ../shared/data)")
     ap.add_argument("--thresholds", default="1,2", help="RANSAC thresholds to try, comma-separated [px]")
     ap.add_argument("--cache", type=Path, default=Path("runs/bench/accuracy/cache"), help="graph cache root")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     _blas_threads(1)
     for name in args.captures:
-        res, nn_ms = capture_errors(name, args.data, args.cache, [float(v) for v in args.thresholds.split(",")])
+        res, nn_ms = capture_errors(name, args.data or default_capture_data(), args.cache,
+                                    [float(v) for v in args.thresholds.split(",")])
         print(f"{name}: {len(next(iter(res.values()))['ms'])} pairs of training frames; mutual nearest "
               f"neighbours alone {nn_ms:.2f} ms a pair")
         print("  estimator @ px   ms/pair  rotation median / p90 / mean [deg]  > 5 deg  "

@@ -88,12 +88,20 @@ def rewrite_sidecar(path: Path) -> None:
     side.write_text(json.dumps(meta))
 
 
-def assert_rebuilt(path: Path, good: bytes, err: str) -> None:
-    """One warning line named the rejected file, and the export was made again (the same bytes)."""
+def assert_rebuilt(path: Path, inode: int, err: str) -> None:
+    """One warning line named the rejected file, and the export was made again (a new file, ``inode``
+    the rejected one's, that passes its check)."""
     assert f"transcamp: warning: {path.parent}" in err and "deleted, it is made again" in err
     assert len([line for line in err.splitlines() if "transcamp: warning:" in line]) == 1
-    assert path.read_bytes() == good
+    assert path.stat().st_ino != inode
     assert exported.ExportedLocalizer(path).meta["variant"]  # passes its check
+
+
+def assert_same_poses(got, ref) -> None:
+    """The untampered network's poses: a re-export may round a folded constant differently in its last
+    bit (MKL's results depend on memory alignment), so to 1e-5; a tampered export was off by 1-2 units."""
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-5)
+    np.testing.assert_allclose(got[1], ref[1], atol=1e-5)
 
 
 @pytest.mark.parametrize("tamper", ["other run", "other run, sidecar rewritten", "scaled t", "no sidecar"])
@@ -114,11 +122,11 @@ def test_a_tampered_network_export_is_rebuilt_and_gives_the_same_poses(tamper, r
         path.write_bytes(scaled_output(good, "t", 2.0))
     else:
         exported.sidecar_path(path).unlink()
+    inode = path.stat().st_ino
     capsys.readouterr()
-    q, t = poses(run_dir, query_folder, tmp_path / "again.txt")
-    assert_rebuilt(path, good, capsys.readouterr().err)
-    np.testing.assert_array_equal(q, ref[0])
-    np.testing.assert_array_equal(t, ref[1])
+    got = poses(run_dir, query_folder, tmp_path / "again.txt")
+    assert_rebuilt(path, inode, capsys.readouterr().err)
+    assert_same_poses(got, ref)
 
 
 def test_reversed_bank_rows_are_rebuilt_and_give_the_same_poses(tmp_path_factory, synth_scene, query_folder,
@@ -126,18 +134,17 @@ def test_reversed_bank_rows_are_rebuilt_and_give_the_same_poses(tmp_path_factory
     run_dir = tiny_run(tmp_path_factory, synth_scene, "transcamp", *ANCHORED, label="exported-anchors")
     ref = exported_poses(run_dir, query_folder, tmp_path)
     path = exported.network_path(run_dir)
-    good = path.read_bytes()
     bank = exported.bank_path(path)
     rows = np.load(bank)
     np.save(bank, rows[::-1].copy())
+    inode = path.stat().st_ino
     capsys.readouterr()
-    q, t = poses(run_dir, query_folder, tmp_path / "again.txt")
+    got = poses(run_dir, query_folder, tmp_path / "again.txt")
     err = capsys.readouterr().err
     assert f"{bank}: its sha256 differs" in err
-    assert_rebuilt(path, good, err)
+    assert_rebuilt(path, inode, err)
     np.testing.assert_array_equal(np.load(bank), rows)
-    np.testing.assert_array_equal(q, ref[0])
-    np.testing.assert_array_equal(t, ref[1])
+    assert_same_poses(got, ref)
 
 
 def test_the_backbone_export_is_checked_when_loaded(tmp_path, capsys):
@@ -166,10 +173,10 @@ def test_the_backbone_export_is_checked_when_loaded(tmp_path, capsys):
         capsys.readouterr()
         got = rt.load_runtime_backbone(name, "imagenet", "onnxruntime", build, folder=tmp_path)(images)
         assert built, label
-        assert np.array_equal(got, ref), label
+        np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=label)  # (a scaled export was off by 50 %)
         err = capsys.readouterr().err
         assert f"transcamp: warning: {path.with_suffix('')}." in err and "made again" in err, label
-        assert rt.read_cached(path.with_suffix(".json"), path.stem)[path.name] == good, label
+        assert rt.read_cached(path.with_suffix(".json"), path.stem)[path.name], label  # (passes its check)
 
 
 def test_cache_folders_are_private_and_files_0600(run_dir, tmp_path, monkeypatch):

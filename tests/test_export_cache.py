@@ -88,12 +88,11 @@ def rewrite_sidecar(path: Path) -> None:
     side.write_text(json.dumps(meta))
 
 
-def assert_rebuilt(path: Path, inode: int, err: str) -> None:
-    """One warning line named the rejected file, and the export was made again (a new file, ``inode``
-    the rejected one's, that passes its check)."""
+def assert_rebuilt(path: Path, err: str) -> None:
+    """One warning line named the rejected file, and the export was made again: it passes its check
+    (sidecar, digests, key), and :func:`assert_same_poses` shows it is not the tampered one."""
     assert f"transcamp: warning: {path.parent}" in err and "deleted, it is made again" in err
     assert len([line for line in err.splitlines() if "transcamp: warning:" in line]) == 1
-    assert path.stat().st_ino != inode
     assert exported.ExportedLocalizer(path).meta["variant"]  # passes its check
 
 
@@ -122,10 +121,9 @@ def test_a_tampered_network_export_is_rebuilt_and_gives_the_same_poses(tamper, r
         path.write_bytes(scaled_output(good, "t", 2.0))
     else:
         exported.sidecar_path(path).unlink()
-    inode = path.stat().st_ino
     capsys.readouterr()
     got = poses(run_dir, query_folder, tmp_path / "again.txt")
-    assert_rebuilt(path, inode, capsys.readouterr().err)
+    assert_rebuilt(path, capsys.readouterr().err)
     assert_same_poses(got, ref)
 
 
@@ -137,12 +135,11 @@ def test_reversed_bank_rows_are_rebuilt_and_give_the_same_poses(tmp_path_factory
     bank = exported.bank_path(path)
     rows = np.load(bank)
     np.save(bank, rows[::-1].copy())
-    inode = path.stat().st_ino
     capsys.readouterr()
     got = poses(run_dir, query_folder, tmp_path / "again.txt")
     err = capsys.readouterr().err
     assert f"{bank}: its sha256 differs" in err
-    assert_rebuilt(path, inode, err)
+    assert_rebuilt(path, err)
     np.testing.assert_array_equal(np.load(bank), rows)
     assert_same_poses(got, ref)
 

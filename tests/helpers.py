@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from transcamp.config import ANCHORS_OFF, load_config
+from transcamp.config import load_config
+from transcamp.config_keys import ANCHORS_OFF
 from transcamp.evaluate import evaluate_run
 from transcamp.localize import localize
 from transcamp.posefile import read_poses

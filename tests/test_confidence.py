@@ -17,7 +17,8 @@ from helpers import tiny_overrides, tiny_run
 from transcamp import confidence as C
 from transcamp import mapping as M
 from transcamp.cli import main
-from transcamp.config import DEFAULTS, load_config
+from transcamp.config import load_config
+from transcamp.config_keys import DEFAULTS
 from transcamp.datasets import load_dataset
 from transcamp.errors import TransCampError
 from transcamp.evaluate import evaluate_run

@@ -15,15 +15,8 @@ import pytest
 import yaml
 
 from transcamp.bench.captures import load_spec, packaged_names
-from transcamp.config import (
-    BACKBONE_MODEL_KEYS,
-    CONFIG_DIR,
-    DEFAULTS,
-    MODEL_CHECKS,
-    load_config,
-    load_preset,
-    preset_names,
-)
+from transcamp.config import CONFIG_DIR, load_config, load_preset, preset_names
+from transcamp.config_keys import BACKBONE_MODEL_KEYS, DEFAULTS, MODEL_CHECKS
 from transcamp.errors import TransCampError
 from transcamp.model.build import check_model_section
 from transcamp.model.network import ModelConfig

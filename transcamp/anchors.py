@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from transcamp.batch import NO_GEOMETRY
-from transcamp.config import DEFAULTS
+from transcamp.config_keys import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph.cache import GraphCache
 from transcamp.graph.prepare import graph_cache_dir, graph_settings, prepare_graph_cache

@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from transcamp.config import DEFAULTS, parse_override
+from transcamp.config import parse_override
+from transcamp.config_keys import DEFAULTS
 from transcamp.errors import TransCampError
 
 

@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from transcamp.config import DEFAULTS
+from transcamp.config_keys import DEFAULTS
 from transcamp.posefile import Confidence
 
 NETWORK = "network"

@@ -21,7 +21,8 @@ import json
 import time
 from pathlib import Path
 
-from transcamp.config import ANCHORS_OFF, load_config
+from transcamp.config import load_config
+from transcamp.config_keys import ANCHORS_OFF
 from transcamp.errors import TransCampError
 from transcamp.runs import checkpoint_step
 from transcamp.synth import synthesize

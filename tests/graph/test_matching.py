@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from transcamp.config import FEATURE_METHODS, TWO_VIEW_ESTIMATORS, load_config
+from transcamp.config import load_config
+from transcamp.config_keys import FEATURE_METHODS, TWO_VIEW_ESTIMATORS
 from transcamp.errors import TransCampError
 from transcamp.graph.features import METHODS, extract_file
 from transcamp.graph.matching import RANSAC_METHODS, invert_rel, match_pair, mutual_ratio_matches

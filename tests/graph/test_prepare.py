@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from transcamp.config import DEFAULTS
+from transcamp.config_keys import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph import prepare as prep
 from transcamp.graph import workers

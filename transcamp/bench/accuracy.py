@@ -39,7 +39,8 @@ from transcamp.bench.jobs import resolve_jobs, run_all
 from transcamp.bench.records import bench_run, check_run_dir, reused_record
 from transcamp.bench.report import aggregate, write_markdown
 from transcamp.cliargs import default_capture_data
-from transcamp.config import VARIANTS, needs_graph
+from transcamp.config import needs_graph
+from transcamp.config_keys import VARIANTS
 from transcamp.data import load_parts
 from transcamp.errors import TransCampError
 from transcamp.hardware import machine_report, resolve_device

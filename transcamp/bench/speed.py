@@ -59,7 +59,8 @@ import torch
 from transcamp.batch import to_tensors
 from transcamp.bench.refine_speed import format_refine, measure_refine
 from transcamp.cliargs import default_capture_data, parse_size
-from transcamp.config import ANCHORS_OFF, DEFAULTS, load_config
+from transcamp.config import load_config
+from transcamp.config_keys import ANCHORS_OFF, DEFAULTS
 from transcamp.embeddings import BackboneEncoder, torch_threads
 from transcamp.errors import TransCampError
 from transcamp.exported import bank_path, network_path

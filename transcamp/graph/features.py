@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from transcamp.config import FEATURE_METHODS
+from transcamp.config_keys import FEATURE_METHODS
 from transcamp.errors import TransCampError
 from transcamp.io import read_gray
 

@@ -7,7 +7,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 
-from transcamp.config import DEFAULTS
+from transcamp.config_keys import DEFAULTS
 from transcamp.errors import TransCampError
 from transcamp.graph.features import FEATURE_KEYS, METHODS
 from transcamp.graph.matching import RANSAC_METHODS

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..config import FREEZE_MODES
+from ..config_keys import FREEZE_MODES
 from ..errors import TransCampError, one_line
 from .efficientnet_lite import EfficientNetLite0
 from .weights import BACKBONES, backbone_stats, lite0_weights_path, read_torch_file

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from transcamp.config import check_model_value, trains_backbone
+from transcamp.config import trains_backbone
+from transcamp.config_keys import check_model_value
 from transcamp.errors import TransCampError
 from transcamp.model.network import ModelConfig, build_model
 from transcamp.model.retrieval import RetrievalLocalizer

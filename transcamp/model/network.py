@@ -28,15 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import (
-    DEFAULTS,
-    FREEZE_MODES,
-    MODEL_CHECKS,
-    NETWORK_VARIANTS,
-    check_correction,
-    check_model_value,
-    uses_anchors,
-)
+from ..config import check_correction, uses_anchors
+from ..config_keys import DEFAULTS, FREEZE_MODES, MODEL_CHECKS, NETWORK_VARIANTS, check_model_value
 from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
@@ -55,7 +48,7 @@ _B = DEFAULTS["backbone"]
 @dataclass
 class ModelConfig:
     """Model hyper-parameters (saved in checkpoints with :meth:`to_dict`): the config's model section,
-    whose defaults and per-key checks live in ``config.DEFAULTS["model"]`` and ``config.MODEL_CHECKS``,
+    whose defaults and per-key checks live in ``config_keys.DEFAULTS["model"]`` and ``config_keys.MODEL_CHECKS``,
     and the backbone, from the backbone section (``feature_dim`` 0: the backbone's pooled size)."""
 
     variant: str = _M["variant"]

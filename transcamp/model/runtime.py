@@ -42,7 +42,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from ..config import BACKBONE_RUNTIMES, cache_root
+from ..config import cache_root
+from ..config_keys import BACKBONE_RUNTIMES
 from ..errors import TransCampError, one_line
 from ..hardware import resolve_count
 from ..io import private_dir, write_atomic_bytes, write_atomic_json

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from transcamp.config import DEFAULTS
+from transcamp.config_keys import DEFAULTS
 from transcamp.errors import TransCampError
 
 _D = DEFAULTS["refine"]
@@ -20,7 +20,7 @@ MAP_KEYS = ("map_neighbours", "map_view_angle", "map_max_error", "min_parallax_d
 
 @dataclass(frozen=True)
 class RefineSettings:
-    """See ``config.DEFAULTS['refine']`` and docs/refine.md for the meaning of every key."""
+    """See ``config_keys.DEFAULTS['refine']`` and docs/refine.md for the meaning of every key."""
 
     map_neighbours: int = _D["map_neighbours"]
     map_view_angle: float = _D["map_view_angle"]

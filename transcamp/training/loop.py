@@ -38,7 +38,8 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from transcamp.anchors import attach_anchors, query_anchors
-from transcamp.config import CONFIG_DIR, VARIANTS, cache_root, load_config, needs_graph
+from transcamp.config import CONFIG_DIR, cache_root, load_config, needs_graph
+from transcamp.config_keys import VARIANTS
 from transcamp.data import Part, load_parts
 from transcamp.errors import TransCampError
 from transcamp.hardware import resolve_device

@@ -219,11 +219,8 @@ def check_intrinsics_sizes(K: np.ndarray | None, paths: Sequence[Path], option: 
         listed = "; ".join(f"{w}x{h}: {len(ps)}, e.g. {ps[0].name}" for (w, h), ps in sorted(sizes.items()))
         raise TransCampError(f"--intrinsics {option}: one camera matrix for images of {len(sizes)} sizes ({listed}); "
                              "localize the images of one camera at a time")
-    (w, h), = sizes
-    cx, cy = K[0, 2], K[1, 2]
-    if not (0 <= cx <= w and 0 <= cy <= h):
-        raise TransCampError(f"--intrinsics {option}: the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} "
-                             "images: is K for another image size?")
+    (size,) = sizes
+    check_intrinsics(K, f"--intrinsics {option}", size)
 
 
 def early_features(checkpoint: str | Path, images: str | Path, every: int = 1,

@@ -47,9 +47,10 @@ __all__ = ["ENGINES", "Localization", "Localizer", "Prediction", "RefineRequest"
 ENGINES = ("auto", "torch", "onnx")
 
 
-def check_intrinsics(K, where: str) -> np.ndarray:
+def check_intrinsics(K, where: str, size: tuple[int, int] | None = None) -> np.ndarray:
     """A 3x3 camera matrix of finite numbers with positive focal lengths and rows 2-3 ``[0 fy cy]``
-    ``[0 0 1]``, as the dataset readers require; ``where`` names its source in the message."""
+    ``[0 0 1]``, as the dataset readers require, and with ``size`` (w, h) its principal point inside
+    images of that size (else K is for another size); ``where`` names its source in the message."""
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.isfinite(K).all():
         raise TransCampError(f"{where}: expected a 3x3 matrix of finite numbers, got shape {K.shape}")
@@ -59,6 +60,9 @@ def check_intrinsics(K, where: str) -> np.ndarray:
     if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
         raise TransCampError(f"{where}: expected a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got rows "
                              f"2-3 {K[1].tolist()} {K[2].tolist()}")
+    if size is not None and not (0 <= K[0, 2] <= size[0] and 0 <= K[1, 2] <= size[1]):
+        raise TransCampError(f"{where}: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
+                             f"{size[0]}x{size[1]} images: is K for another image size?")
     return K
 
 

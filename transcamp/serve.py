@@ -192,13 +192,9 @@ def parse_intrinsics(text: str | None, size: tuple[int, int]) -> np.ndarray | No
         raise ServiceError(400, "intrinsics: expected a JSON 3x3 matrix of numbers, e.g. "
                                 "[[500, 0, 320], [0, 500, 240], [0, 0, 1]]") from None
     try:
-        K = check_intrinsics(K, "intrinsics")
+        return check_intrinsics(K, "intrinsics", size)
     except TransCampError as exc:
         raise ServiceError(400, str(exc)) from None
-    if not (0 <= K[0, 2] <= size[0] and 0 <= K[1, 2] <= size[1]):
-        raise ServiceError(400, f"intrinsics: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
-                                f"{size[0]}x{size[1]} image: is K for another image size?")
-    return K
 
 
 def scene_info(loc: Localizer) -> dict:

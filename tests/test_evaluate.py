@@ -83,6 +83,29 @@ def test_eval_skip_changes_the_windows(run_dir, tmp_path, capsys):
     assert "--skip" in capsys.readouterr().err
 
 
+def test_the_runs_query_skip_is_the_default_of_eval_and_localize(run_dir, tmp_path, capsys):
+    """``localize.skip`` spaces the query windows of a run whose training windows ``graph.skip`` spaces
+    (eval, localize and serve take it by default); a bad value is one line naming the key."""
+    import shutil
+
+    import yaml
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("eval-*"))
+    cfg = yaml.safe_load((copy / "config.yaml").read_text())
+    cfg["localize"] = {**cfg.get("localize", {}), "skip": 2}
+    (copy / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert load_run(copy).skip == 2 and load_run(run_dir).skip == 1
+    own = evaluate_run(copy, out_dir=tmp_path / "own", device="cpu", graph_plot=False, progress=False)
+    two = evaluate_run(run_dir, out_dir=tmp_path / "two", device="cpu", graph_plot=False, progress=False, skip=2)
+    assert own.summary["skip"] == 2 and np.allclose(own.t, two.t)
+    cfg["localize"]["skip"] = 0
+    (copy / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert cli.main(["eval", "--run", str(copy), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "localize.skip" in err and len(err.splitlines()) == 1
+
+
 def test_eval_train_split_and_posenet(tmp_path_factory, synth_scene, tmp_path):
     run = tiny_run(tmp_path_factory, synth_scene, "posenet")
     result = evaluate_run(run, split="train", out_dir=tmp_path / "p", device="cpu", progress=False)

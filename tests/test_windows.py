@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from transcamp.errors import TransCampError
-from transcamp.windows import neighbour_windows, sequence_groups, train_windows
+from transcamp.windows import frame_spacing, matching_skip, neighbour_windows, sequence_groups, train_windows
 from transcamp.windows import test_windows as tile_windows  # not collected as a test
 
 
@@ -158,3 +158,30 @@ def test_neighbour_windows_accept_torch_tensors():
     torch = pytest.importorskip("torch")
     desc, _ = _clustered_descriptors()
     assert neighbour_windows(torch.from_numpy(desc).float(), 3) == neighbour_windows(desc, 3)
+
+
+def every_kth(frames: list[F], k: int) -> tuple[list[F], list[F]]:
+    """(training, test) of an every-k-th split by position, as the readers' ``split_every``."""
+    return ([f for i, f in enumerate(frames) if i % k != k - 1], [f for i, f in enumerate(frames) if i % k == k - 1])
+
+
+@pytest.mark.parametrize("k", [2, 4, 5, 8])
+def test_matching_skip_spaces_training_windows_as_consecutive_test_frames(k):
+    train, test = every_kth(split({"a": 10 * k + 3}), k)
+    assert frame_spacing(test) == k
+    assert matching_skip(train, test) == k - 1
+    assert frame_spacing(train, k - 1) == k
+    # the validation split inside the training frames (every k-th training frame held out) gives k - 1 too
+    val_train, val = every_kth(train, k)
+    assert matching_skip(val_train, val) == k - 1
+
+
+def test_matching_skip_is_one_for_whole_test_sequences_and_without_pairs():
+    frames = split({"seq-01": 30, "seq-02": 30, "seq-03": 20})
+    train, test = frames[:60], frames[60:]       # the last sequence is test, its frames consecutive
+    assert matching_skip(train, test) == 1
+    assert matching_skip(train, [frames[0]]) == 1          # one test frame: no spacing to match
+    assert matching_skip(train, []) == 1
+    assert frame_spacing([F("a", 0), F("b", 0)]) is None   # no two frames of one sequence
+    # test frames of one sequence, training frames of another, both every 3rd capture frame
+    assert matching_skip([F("a", i) for i in range(0, 60, 3)], [F("b", i) for i in range(0, 30, 6)]) == 2

@@ -80,7 +80,13 @@ class RunSettings:
 
     @property
     def skip(self) -> int:
-        return int(self.config["graph"]["skip"])
+        """The query windows' skip: ``localize.skip``, else the training windows' ``graph.skip``."""
+        query = (self.config.get("localize") or {}).get("skip")
+        if query is None:
+            return int(self.config["graph"]["skip"])
+        if isinstance(query, bool) or not isinstance(query, int) or query < 1:
+            raise TransCampError(f"the run's config.yaml: localize.skip must be an integer >= 1, got {query!r}")
+        return query
 
     @property
     def unordered(self) -> bool:
@@ -334,7 +340,7 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
             raise TransCampError(f"{origins.get(f'model.{key}', where)}: {exc}") from None
     need(cfg["optim"]["name"] in OPTIMIZERS, "optim.name",
          f"unknown optimizer {cfg['optim']['name']!r} (one of {', '.join(OPTIMIZERS)})")
-    for key in ("lr_start", "lr_end"):
+    for key in ("lr_start", "lr_end", "ray_lr_scale"):
         number(f"optim.{key}", cfg["optim"][key], positive=True)
     for key in ("steps", "batch", "eval_every", "checkpoint_every", "log_every"):
         number(f"train.{key}", cfg["train"][key], positive=True, integer=True)
@@ -346,6 +352,8 @@ def validate_config(cfg: dict, where: str = "config", origins: dict[str, str] | 
         need(0 < cfg["train"]["ema"] < 1, "train.ema", f"the EMA decay must be in (0, 1), got {cfg['train']['ema']!r}")
     for key in ("window", "skip"):
         number(f"graph.{key}", cfg["graph"][key], positive=True, integer=True)
+    if cfg["localize"]["skip"] is not None:
+        number("localize.skip", cfg["localize"]["skip"], positive=True, integer=True)
     number("train.anchor_topk", cfg["train"]["anchor_topk"], positive=True, integer=True)
     number("train.anchor_exclude", cfg["train"]["anchor_exclude"], integer=True)
     need(cfg["train"]["anchor_exclude"] >= 0, "train.anchor_exclude", "must be >= 0")

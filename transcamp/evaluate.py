@@ -208,7 +208,8 @@ def evaluate_run(run_dir: str | Path, split: str = "test", out_dir: str | Path |
                  correction: dict | None = None, force: bool = False) -> EvalResult:
     """Predict and score ``split`` of the run's dataset; write the files listed in the module doc.
 
-    ``skip``: windows take every skip-th frame of the split (default: the run's ``graph.skip``).
+    ``skip``: windows take every skip-th frame of the split (default: the run's query skip, ``localize.skip``,
+    else ``graph.skip``).
     Under an every-k-th protocol, a run trained with ``graph.skip = k - 1`` and evaluated with
     ``skip=1`` sees training and test windows whose frames are k capture frames apart.
     The run predicts in PyTorch (``Localizer.from_run(engine="torch")``: the poses of the network
@@ -334,7 +335,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--thresholds", default=DEFAULT_THRESHOLDS_SPEC,
                         help=f"recall levels 'T,Rdeg' separated by ';' (default: {DEFAULT_THRESHOLDS_SPEC})")
     parser.add_argument("--skip", type=int, default=None, metavar="S",
-                        help="windows take every S-th frame of the split (default: the run's graph.skip); "
+                        help="windows take every S-th frame of the split (default: the run's localize.skip, else "
+                             "graph.skip); "
                              "e.g. 1 for a run trained with graph.skip=k-1 under an every-k-th test protocol")
     parser.add_argument("--graph-window", type=int, default=None, metavar="K",
                         help="window drawn in graph.png (default: the one with the most edges)")

@@ -377,7 +377,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                        help="images are a set: neighbour windows by descriptor (default for a folder)")
     parser.add_argument("--window", type=int, default=None, metavar="N", help="frames per graph (default: the run's)")
     parser.add_argument("--skip", type=int, default=None, metavar="S",
-                        help="sequential: every S-th frame inside a window (default: the run's)")
+                        help="sequential: every S-th frame inside a window (default: the run's localize.skip, else "
+                             "graph.skip)")
     parser.add_argument("--glob", default="*", metavar="PATTERN",
                         help="folder: only images matching PATTERN, e.g. '*.color.png' (default: all images)")
     parser.add_argument("--every", type=int, default=1, metavar="K", help="keep every K-th image / video frame")

@@ -9,7 +9,7 @@ The run is loaded once (``localizer.Localizer.from_run``); FastAPI + uvicorn ser
   units), its confidence (verified inliers, refinement path, no-edge flag) and the seconds of
   each stage. Without a ``stream`` the image is localized alone (``localize --sequential
   --window 1`` of that image); with one, in a window of itself and the stream's previous
-  ``window - 1`` frames (every ``graph.skip``-th), as the temporal graph was trained
+  ``window - 1`` frames (every ``localize.skip``-th, else ``graph.skip``-th), as the temporal graph was trained
   (``localize --sequential --skip 1`` of exactly those frames). A stream is created on its first
   frame and keeps only the encoded bytes of the frames its next windows need.
 * ``GET /health``, ``GET /map`` (the run's scene, camera, units, variant, window); OpenAPI docs

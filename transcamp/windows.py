@@ -9,6 +9,7 @@ Windows never mix sequences. ``skip`` counts positions in the split, not ``.inde
 * :func:`train_windows` – random windows for training.
 * :func:`test_windows` – a tiling: every frame in exactly one window.
 * :func:`neighbour_windows` – unordered sets: a frame plus its most similar frames.
+* :func:`matching_skip` – the training skip whose windows are spaced as the query windows are.
 """
 
 from __future__ import annotations
@@ -85,6 +86,34 @@ def train_windows(frames: Sequence, size: int, skip: int = 1, num: int | None = 
             start = int(gen.integers(0, min(skip, len(members))))
             windows.append(members[start::skip][:size])
     return windows
+
+
+def frame_spacing(frames: Sequence, skip: int = 1) -> float | None:
+    """The median ``.index`` step between frames ``skip`` positions apart in one sequence (None: no such pair)."""
+    steps = []
+    for members in _groups(frames):
+        idx = [frames[p].index if not isinstance(frames[p], str) else p for p in members]
+        steps += [b - a for a, b in zip(idx, idx[skip:])]
+    return float(np.median(steps)) if steps else None
+
+
+def matching_skip(train: Sequence, queries: Sequence, max_skip: int = 16) -> int:
+    """The training ``graph.skip`` whose windows step through the capture as windows of consecutive
+    ``queries`` do (query skip 1): under an every-k-th protocol, k - 1; where the queries are whole
+    sequences of consecutive frames, 1. The steps are compared on a log scale (the smaller skip on a tie);
+    1 where either split has no two frames of one sequence."""
+    target = frame_spacing(queries) if len(queries) else None
+    if not target or target <= 0 or not len(train):
+        return 1
+    best, best_gap = 1, math.inf
+    for skip in range(1, max_skip + 1):
+        spacing = frame_spacing(train, skip)
+        if spacing is None or spacing <= 0:
+            break
+        gap = abs(math.log(spacing / target))
+        if gap < best_gap - 1e-9:
+            best, best_gap = skip, gap
+    return best
 
 
 def test_windows(frames: Sequence, size: int, skip: int = 1) -> list[list[int]]:

@@ -116,18 +116,11 @@ def test_export_of_an_anchored_run(tmp_path_factory, synth_scene, tmp_path, caps
         assert anchors["per_node"] == per_node and len(anchors["training_frames"]) == anchors["bank"]
 
 
-@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
-def test_export_of_a_gated_run(tmp_path_factory, synth_scene, tmp_path, fmt):
-    """model.correction_gate learned: the gate is inside the exported network, whose poses match
-    PyTorch's with gates that differ per node; a closed gate (the start alone) exports other poses."""
-    from model.test_gate import RUN_OVERRIDES
-
+def _exported_head_matches(run, head, fmt: str, out: Path, change) -> None:
+    """``run`` exported to ``out`` gives PyTorch's poses with ``head`` (a last layer of the run's network) as it
+    is; after ``change(head)`` the network gives other poses (the head is read)."""
     from transcamp.export import export_loaded
 
-    run = load_run(tiny_run(tmp_path_factory, synth_scene, "transcamp", *RUN_OVERRIDES, label="gated"))
-    head = run.model.gate_head.mlp[2]
-    torch.nn.init.normal_(head.weight, generator=torch.Generator().manual_seed(0))   # gates away from 0.5
-    out = tmp_path / f"gated.{fmt}"
     meta = export_loaded(run, fmt, out)
     assert meta["max_abs_diff"] <= ATOL
     net = build_exportable(run)
@@ -137,9 +130,39 @@ def test_export_of_a_gated_run(tmp_path_factory, synth_scene, tmp_path, fmt):
     fn = load_exported(out)
     for r, g in zip(ref[:2], fn(*feed(inputs, net))[:2]):
         np.testing.assert_allclose(g, r, atol=ATOL)
-    torch.nn.init.zeros_(head.weight)
-    torch.nn.init.constant_(head.bias, -1e4)
+    change(head)
     assert not np.allclose(reference_outputs(build_exportable(run), inputs)[1], ref[1], atol=1e-4)
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_export_of_a_gated_run(tmp_path_factory, synth_scene, tmp_path, fmt):
+    """model.correction_gate learned: the gate is inside the exported network, whose poses match
+    PyTorch's with gates that differ per node; a closed gate (the start alone) exports other poses."""
+    from model.test_gate import RUN_OVERRIDES
+
+    run = load_run(tiny_run(tmp_path_factory, synth_scene, "transcamp", *RUN_OVERRIDES, label="gated"))
+    head = run.model.gate_head.mlp[2]
+    torch.nn.init.normal_(head.weight, generator=torch.Generator().manual_seed(0))   # gates away from 0.5
+
+    def close(layer):
+        torch.nn.init.zeros_(layer.weight)
+        torch.nn.init.constant_(layer.bias, -1e4)
+
+    _exported_head_matches(run, head, fmt, tmp_path / f"gated.{fmt}", close)
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_export_of_a_run_with_learned_ray_weights(tmp_path_factory, synth_scene, tmp_path, fmt):
+    """model.anchor_ray_weights learned: the weights and the second meeting of the rays are inside the export,
+    whose poses match PyTorch's with weights that differ per ray; other weights export other poses."""
+    run = load_run(tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval",
+                            "train.anchor_exclude=1", "model.anchor_votes=2", "model.anchor_geometry=true",
+                            "model.anchor_triangulate=3", "model.anchor_ray_sigma_deg=1.0",
+                            "model.anchor_ray_weights=learned", label="ray-weights"))
+    head = run.model.ray_head.mlp[2]
+    torch.nn.init.normal_(head.weight, generator=torch.Generator().manual_seed(0))   # weights away from 1
+    _exported_head_matches(run, head, fmt, tmp_path / f"rays.{fmt}", lambda layer: torch.nn.init.normal_(
+        layer.weight, std=3.0, generator=torch.Generator().manual_seed(1)))
 
 
 def test_export_metadata_and_posenet(tmp_path_factory, synth_scene, tmp_path):

@@ -57,8 +57,9 @@ class GraphLoss(nn.Module):
     """``GraphLoss(...)(out, batch) -> (total, {"rel_rot", "rel_trans", "abs_rot", "abs_trans"})``.
 
     ``out``: the model outputs ``q [B,N,4]``, ``t [B,N,3]``, ``edge_q [B,N,N,4]``, ``edge_t
-    [B,N,N,3]``; ``batch``: ``q_gt``, ``t_gt``, ``node_mask`` and ``edge_mask``. The terms are the
-    unweighted means; ``total`` applies α, α′, β, β′.
+    [B,N,N,3]``, and ``start_t [B,N,3]`` of a model with learned ray weights (its start alone, whose
+    translation term is added to ``abs_trans``); ``batch``: ``q_gt``, ``t_gt``, ``node_mask`` and
+    ``edge_mask``. The terms are the unweighted means; ``total`` applies α, α′, β, β′.
     """
 
     def __init__(self, alpha: float = 1.0, alpha_t: float = 1.0, beta: float = 1.0, beta_t: float = 1.0,
@@ -96,6 +97,8 @@ class GraphLoss(nn.Module):
 
         abs_rot = _masked_mean(self._rho(rotation_distance(q, q_gt, self.rot_distance)), node_mask)
         abs_trans = _masked_mean(self._rho(_trans_distance(t, t_gt)), node_mask)
+        if "start_t" in out:  # learned ray weights: their meeting point alone is supervised too
+            abs_trans = abs_trans + _masked_mean(self._rho(_trans_distance(out["start_t"], t_gt)), node_mask)
 
         eq, et = out["edge_q"], out["edge_t"]
         parts: List[Tuple[torch.Tensor, torch.Tensor]] = []

@@ -13,6 +13,8 @@ Pipeline (``variant="transcamp"``)::
     z   = TemporalEncoder^L(z, order)                            skipped by ``graph``
     (ω_i, t_i) = AbsHead(z_i, p_i);  (ω_ij, t_ij) = RelHead(e_ij | z_i, z_j, rel_init_ij)
           (anchored, ``correction_gate="learned"``: p_i ⊕ g_i·Δ_i, g_i = Gate(z_i, start quality))
+          (triangulated, ``anchor_ray_weights="learned"``: p_i's centre where the anchors' rays meet with
+           weights w_ik = RayWeights(z_i, ray_ik): the graph decides which rays to trust)
 
 ``posenet`` regresses each image alone (MLP on ``x_i``); its edge outputs are the relative poses
 implied by its absolute predictions and its attention the identity.
@@ -34,11 +36,12 @@ from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
 from .graph_transformer import GraphTransformerLayer
-from .heads import AbsolutePoseHead, CorrectionGate, RelativePoseHead, unit_canonical
+from .heads import AbsolutePoseHead, CorrectionGate, RayWeights, RelativePoseHead, unit_canonical
 from .mpnn import CorrespondenceEncoder, MPNNLayer
 from .temporal import TemporalEncoder
 
 VARIANTS = NETWORK_VARIANTS
+RAY_INPUTS = 7  # each anchor ray's inputs to the learned ray weights (TransCamP._ray_inputs)
 
 
 _M = DEFAULTS["model"]
@@ -76,6 +79,7 @@ class ModelConfig:
     anchor_geometry: bool = _M["anchor_geometry"]
     anchor_triangulate: int = _M["anchor_triangulate"]
     anchor_ray_sigma_deg: float = _M["anchor_ray_sigma_deg"]
+    anchor_ray_weights: str = _M["anchor_ray_weights"]
     anchor_translation: str = _M["anchor_translation"]
     correction_scale: float = _M["correction_scale"]
     correction_threshold: float = _M["correction_threshold"]
@@ -107,6 +111,10 @@ class ModelConfig:
         if self.correction_gate != "none" and self.anchor == "none":
             raise TransCampError("model.correction_gate needs model.anchor: retrieval (it gates the correction of "
                                  "the anchors' start); set model.correction_gate=none")
+        if self.anchor_ray_weights == "learned" and (not self.anchor_triangulate
+                                                     or self.anchor_translation != "start"):
+            raise TransCampError("model.anchor_ray_weights: learned weighs the rays of a triangulated start: it needs "
+                                 "model.anchor_triangulate >= 2 and model.anchor_translation: start")
         if self.anchor_triangulate and not self.anchor_geometry:
             raise TransCampError("model.anchor_triangulate needs model.anchor_geometry: true (the rays are the "
                                  "two-view directions from the anchors)")
@@ -171,6 +179,11 @@ class TransCamP(nn.Module):
     rays are nearly parallel, as along a road, the meeting point is ill-posed).
     ``cfg.correction_gate="learned"``: each node also predicts ``gate [B,N]`` in [0, 1], the share
     of its correction it takes, in training too (:meth:`_start_quality` lists the gate's inputs).
+    ``cfg.anchor_ray_weights="learned"``: the triangulated centre is solved again after the graph
+    layers, each anchor's ray weighted by :class:`~transcamp.model.heads.RayWeights` from the node's
+    final features and the ray's own inputs (:meth:`_ray_inputs`); in training the output also holds
+    that centre alone, ``start_t [B,N,3]``, which the loss supervises beside ``t`` (prediction at
+    ``correction_scale 0`` is that start).
 
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
@@ -232,6 +245,8 @@ class TransCamP(nn.Module):
         self.gated = self.anchored and cfg.correction_gate == "learned"
         quality_dim = 2 + (1 if self.anchor_geometry else 0) + (4 if self.anchor_triangulate else 0)
         self.gate_head = CorrectionGate(D, quality_dim) if self.gated else None
+        self.ray_weighted = self.anchor_triangulate > 0 and cfg.anchor_ray_weights == "learned"
+        self.ray_head = RayWeights(D, RAY_INPUTS) if self.ray_weighted else None
 
     # ------------------------------------------------------------------ anchors
     def set_anchors(self, features: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> None:
@@ -281,14 +296,44 @@ class TransCamP(nn.Module):
         pass keeps its anchor's centre). ``inputs``: whether it was, and the
         square root of the rays' spread (about the sine of the angle between them).
         """
+        origins, rays, valid = self._rays(idx, geom)
+        # in float64: the reweighted solve amplifies float32 rounding (an export would not match)
+        point, spread, ok = intersect_rays_tensor(origins, rays, valid, self.ray_sigma)
+        return point.to(geom.dtype), torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt().to(geom.dtype)), -1)
+
+    def _rays(self, idx: torch.Tensor, geom: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(origins, directions [B,N,k,3], valid [B,N,k])`` in float64 of anchors ``idx [B,N,k]``: each
+        anchor's centre and its two-view direction to the node in the world; valid where the pair has a
+        verified two-view pose."""
         pose = self.anchor_pose[idx].to(geom.dtype)
         direction = geom[..., 4:7]
         valid = (geom[..., 7] > 0) & ((direction * direction).sum(-1) > 0.25)
         rays = _quat_rotate(pose[..., :4], direction)
-        # in float64: the reweighted solve amplifies float32 rounding (an export would not match)
-        point, spread, ok = intersect_rays_tensor(pose[..., 4:].double(), rays.double(), valid.double(),
-                                                  self.ray_sigma)
-        return point.to(geom.dtype), torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt().to(geom.dtype)), -1)
+        return pose[..., 4:].double(), rays.double(), valid.double()
+
+    def _ray_inputs(self, x: torch.Tensor, idx: torch.Tensor, geom: torch.Tensor, origins: torch.Tensor,
+                    rays: torch.Tensor, valid: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+        """``[B,N,k,RAY_INPUTS]``, what each ray says of itself, free of the scene's scale: valid, the
+        pair's score, ``log(1 + a/σ)`` of its angle ``a`` to the fixed meeting point ``point``, the log of
+        its distance to that point over the rays' mean, whether the point is in front, its rank among
+        the anchors by similarity (training draws the anchors in random order, prediction takes them
+        best first: the rank by similarity is the same in both), and the cosine similarity of the
+        node's and the anchor's features. Zero where not valid."""
+        eps = 1e-12
+        u = rays / (rays * rays).sum(-1, keepdim=True).sqrt().clamp_min(eps)
+        offset = point.double().unsqueeze(-2) - origins
+        depth = (offset * u).sum(-1)
+        dist = (offset * offset).sum(-1).sqrt()
+        across = offset - depth.unsqueeze(-1) * u
+        sine = (across * across).sum(-1).sqrt() / dist.clamp_min(eps)
+        mean = (dist * valid).sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1.0)
+        ratio = (dist.clamp_min(eps) / mean.clamp_min(eps)).log().clamp(-3.0, 3.0)
+        sigma = self.ray_sigma if self.ray_sigma > 0.0 else math.radians(1.0)
+        sim = (F.normalize(x, dim=-1).unsqueeze(-2) * F.normalize(self.anchor_feat[idx], dim=-1)).sum(-1)
+        rank = torch.argsort(torch.argsort(-sim, dim=-1), dim=-1).double() / float(max(idx.shape[-1] - 1, 1))
+        parts = [valid, geom[..., 7].double(), torch.log1p(sine / sigma), ratio, (depth > 0).double(), rank,
+                 sim.double()]
+        return (torch.stack(parts, -1) * valid.unsqueeze(-1)).to(x.dtype)
 
     def _agreement(self, idx: torch.Tensor) -> torch.Tensor:
         """``[B,N,2]``: how far the anchors ``idx [B,N,k]`` disagree, the RMS distance of their centres
@@ -430,6 +475,7 @@ class TransCamP(nn.Module):
             raise TransCampError(f"batch anchor_geom must be anchor_index's shape {ranked.shape} + (8,)")
         centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
         agreement: Optional[torch.Tensor] = None
+        rays: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = None
         if self.anchor_triangulate > 0 and geom is not None:
             if ranked.shape[-1] < self.anchor_triangulate:
                 raise TransCampError(f"this model triangulates from {self.anchor_triangulate} anchors per node, "
@@ -437,15 +483,21 @@ class TransCamP(nn.Module):
             n = self.anchor_triangulate
             centre = self._triangulated(ranked[..., :n], geom[..., :n, :])
             agreement = self._agreement(ranked[..., :n])
+            if self.ray_weighted:
+                origins, directions, valid = self._rays(ranked[..., :n], geom[..., :n, :])
+                rays = (origins, directions, valid, self._ray_inputs(x, ranked[..., :n], geom[..., :n, :], origins,
+                                                                     directions, valid, centre[0]))
         passes = 1 if self.training else min(self.anchor_votes, ranked.shape[-1])
         outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None,
-                                   centre, agreement) for k in range(passes)]
+                                   centre, agreement, rays) for k in range(passes)]
         return outs[0] if len(outs) == 1 else _average_outputs(outs)
 
     def _forward_once(self, batch: Dict[str, torch.Tensor], x: torch.Tensor, fmap: Optional[torch.Tensor],
                       anchor_index: Optional[torch.Tensor], anchor_geom: Optional[torch.Tensor],
                       centre: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-                      agreement: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+                      agreement: Optional[torch.Tensor] = None,
+                      rays: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = None
+                      ) -> Dict[str, torch.Tensor]:
         node_mask = batch["node_mask"]
         B, N = x.shape[0], x.shape[1]
         keep = node_mask.unsqueeze(-1).to(x.dtype)
@@ -501,6 +553,16 @@ class TransCamP(nn.Module):
         if temporal is not None:
             h = temporal(h, batch["order"], node_mask)
 
+        start_t: Optional[torch.Tensor] = None
+        ray_head = self.ray_head
+        if ray_head is not None and rays is not None and centre is not None:
+            weights = ray_head(h, rays[3]).double() * rays[2]
+            # relative weights: rescaled to the valid rays' count, which is what decides whether the rays met
+            weights = weights * (rays[2].sum(-1, keepdim=True) / weights.sum(-1, keepdim=True).clamp_min(1e-12))
+            point, _, ok = intersect_rays_tensor(rays[0], rays[1], weights, self.ray_sigma)
+            met = (centre[1][..., 0] > 0.5) & ok   # where the fixed start was the rays' meeting point too
+            start_t = torch.where(met.unsqueeze(-1), point.to(p.dtype), p[..., 4:]) * keep
+            p = torch.cat((p[..., :4], start_t), -1)
         d = self.abs_head.mlp(h)
         gate: Optional[torch.Tensor] = None
         gate_head = self.gate_head
@@ -526,6 +588,8 @@ class TransCamP(nn.Module):
         out = {"q": q, "t": t, "edge_q": edge_q, "edge_t": edge_t, "attention": attention}
         if gate is not None:
             out["gate"] = gate.squeeze(-1)
+        if start_t is not None and self.training:
+            out["start_t"] = start_t
         return out
 
 

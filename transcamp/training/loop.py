@@ -248,7 +248,8 @@ def _train(cfg: dict, run_dir: Path, resume: bool, init_from, max_steps: int | N
     if not dist_info.main:
         attach_anchors(model, parts, cfg["train"], caches, cfg["graph"], False)
     loss_fn = build_loss(cfg["loss"])
-    optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"])), cfg["optim"])
+    optimizer = build_optimizer(param_groups(model, float(cfg["backbone"]["lr_scale"]),
+                                             float(cfg["optim"]["ray_lr_scale"])), cfg["optim"])
     scheduler = build_scheduler(optimizer, cfg)
     amp = bool(cfg["train"]["amp"]) and (device.type == "cuda" or bool(cfg["train"]["amp_cpu"]))
     if cfg["train"]["amp"] and not amp and show:

@@ -2,7 +2,7 @@
 
 The paper trains with SGD and a learning rate annealed geometrically from 1e-3 to 1e-5
 (:func:`geometric_lr_factor`); Adam and AdamW are offered too. A fine-tuned backbone gets its own
-parameter group at ``lr * backbone.lr_scale``.
+parameter group at ``lr * backbone.lr_scale``, and learned ray weights theirs at ``lr * optim.ray_lr_scale``.
 
 Adam and AdamW use the fused kernel (one pass over all parameters) where torch has it: on the CPU
 it updates the 84 tensors of the benchmark's network in 2.6 ms against 13 ms for the per-tensor
@@ -26,13 +26,18 @@ def build_loss(loss_cfg: dict):
         raise TransCampError(f"config: loss section: {exc}") from exc
 
 
-def param_groups(model, backbone_lr_scale: float = 1.0) -> list[dict]:
-    """Trainable parameters; a fine-tuned backbone's in their own group at ``lr * backbone_lr_scale``."""
+def param_groups(model, backbone_lr_scale: float = 1.0, ray_lr_scale: float = 1.0) -> list[dict]:
+    """Trainable parameters; a fine-tuned backbone's in their own group at ``lr * backbone_lr_scale``, and
+    learned ray weights' (``model.anchor_ray_weights``) at ``lr * ray_lr_scale``."""
     head, body = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
             (body if name.startswith("backbone.") else head).append(p)
+    rays = [p for n, p in model.named_parameters() if p.requires_grad and n.startswith("ray_head.")]
+    head = [p for p in head if all(p is not r for r in rays)]
     groups = [{"params": head, "lr_scale": 1.0}]
+    if rays:
+        groups.append({"params": rays, "lr_scale": float(ray_lr_scale)})
     if body:
         groups.append({"params": body, "lr_scale": float(backbone_lr_scale)})
     return groups

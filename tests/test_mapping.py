@@ -50,15 +50,15 @@ def test_map_chooses_on_validation_and_writes_a_localizer(mapped, synth_scene, t
     out, choice, printed = mapped
     assert [c["preset"] for c in choice["candidates"]] == list(M.PRESETS_BY_SEQUENCES)
     budget = choice["budget"]
-    assert budget == {**budget, "full_steps": 4, "candidate_steps": 1, "candidates": 4, "total_steps": 8}
-    assert budget["total_steps"] <= M.MAX_BUDGET * budget["full_steps"] and budget["full_trainings"] == 2
+    assert budget == {**budget, "full_steps": 4, "candidate_steps": 2, "candidates": 4, "total_steps": 12}
+    assert budget["total_steps"] <= M.MAX_BUDGET * budget["full_steps"] and budget["full_trainings"] == 3
     ds = load_dataset("7scenes", synth_scene)
     test_names = {f.name for f in ds.split("test")}
     for cand in choice["candidates"]:
         run = Path(cand["run"])
-        assert run == out / "candidates" / cand["preset"] and cand["steps"] == 1
+        assert run == out / "candidates" / cand["preset"] and cand["steps"] == 2
         cfg = load_config(run / "config.yaml")
-        assert cfg["data"]["holdout_sequences"] == ["seq-02"] and cfg["train"]["steps"] == 1
+        assert cfg["data"]["holdout_sequences"] == ["seq-02"] and cfg["train"]["steps"] == 2
         predicted = set(read_poses(run / "eval-test" / "predictions.txt").names)
         assert predicted and not predicted & test_names   # the validation frames are training frames
         scales = [r["correction_scale"] for r in cand["rows"]]
@@ -74,8 +74,10 @@ def test_map_chooses_on_validation_and_writes_a_localizer(mapped, synth_scene, t
     assert final == load_config(choice["config"])
     assert final["model"]["correction_scale"] == (1.0 if best["correction_scale"] is None else best["correction_scale"])
     assert final["localize"]["refine"] is bool(choice["choice"]["refine"])  # localize follows the choice
+    # whole test walks of consecutive frames: training windows of consecutive frames, queries the same
+    assert (final["graph"]["skip"], final["localize"]["skip"]) == (1, 1) and choice["windows"]["final_skip"] == 1
     lines = printed.strip().splitlines()
-    assert len(lines) <= 10 and lines[-2].startswith("chosen: ") and "2 full trainings (at most 2)" in lines[1]
+    assert len(lines) <= 11 and lines[-2].startswith("chosen: ") and "3 full trainings (at most 3)" in lines[1]
     assert choice["command"].startswith("transcamp map ") and "--steps 4" in choice["command"]
     (tmp_path / "q").mkdir()
     poses = localize(out, copy_test_images(tmp_path / "q", synth_scene, 4), tmp_path / "poses.txt", device="cpu",
@@ -94,7 +96,7 @@ def test_a_rerun_reuses_everything_and_other_settings_are_refused(mapped, synth_
     assert again["choice"] == choice["choice"] and again["candidates"] == choice["candidates"]
     assert {p: p.stat().st_mtime_ns for p in out.rglob("checkpoint.pt")} == stamps
     capsys.readouterr()
-    assert main(map_args(synth_scene, out, out.parent / "cache", "--budget", "3")) == 2
+    assert main(map_args(synth_scene, out, out.parent / "cache", "--budget", "2")) == 2
     err = capsys.readouterr().err
     assert "holds a map of other settings (budget)" in err and "--force" in err and err.count("\n") == 1
 
@@ -125,26 +127,42 @@ def test_an_interrupted_map_resumes_and_reuses_its_candidates(synth_scene, tmp_p
     assert {p: p.stat().st_mtime_ns for p in (out / "candidates").glob("*/bench.json")} == records
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4]
-    assert json.loads((out / "choice.json").read_text())["budget"]["candidate_steps"] == 2
+    assert json.loads((out / "choice.json").read_text())["budget"]["candidate_steps"] == 4
 
 
 def test_the_budget_is_bounded_and_the_request_checked(synth_scene):
     data = {"format": "7scenes", "root": str(synth_scene), "scene": None, "split_every": None}
     base = M.MapRequest(data=data, base="synth", steps=100)
     p = M.plan(base)
-    assert (p.full_steps, p.candidate_steps, len(p.presets)) == (100, 25, 4)
-    assert M.plan(M.MapRequest(data=data, base="synth", steps=100, budget=3.0)).candidate_steps == 50
+    assert (p.full_steps, p.candidate_steps, len(p.presets)) == (100, 50, 4)
+    assert M.plan(M.MapRequest(data=data, base="synth", steps=100, budget=2.0)).candidate_steps == 25
     assert M.plan(M.MapRequest(data=data, base="synth", steps=100, holdout_every=4)).validation == [
         "data.holdout_every=4"]
     for request, words in [
         (M.MapRequest(data=data, base="synth", budget=3.5), "at most 3 full trainings"),
         (M.MapRequest(data=data, base="synth", budget=1.0), "above 1"),
-        (M.MapRequest(data=data, base="synth", steps=3), "leaves no step for each of 4 presets: give at least 4"),
+        (M.MapRequest(data=data, base="synth", steps=1), "leaves no step for each of 4 presets: give at least 2"),
         (M.MapRequest(data=data, base="synth", presets=("orbit", "circle")), "unknown preset 'circle'"),
         (M.MapRequest(data=data, base="synth", sets=("train.steps=5",)), "--set train.steps=5: transcamp map sets"),
     ]:
         with pytest.raises(TransCampError, match=words):
             M.plan(request)
+
+
+def test_windows_are_spaced_by_the_split_unless_the_sets_give_a_skip():
+    """Every k-th frame test: training windows every (k - 1)-th training frame on the capture, and on the
+    validation split inside it, queries consecutive; a ``graph.skip`` the request sets is kept."""
+    from types import SimpleNamespace
+
+    frames = [SimpleNamespace(sequence="a", index=i) for i in range(60)]
+    train, test = [f for f in frames if f.index % 5 != 4], [f for f in frames if f.index % 5 == 4]
+    val_train, val = [f for i, f in enumerate(train) if i % 5 != 4], [f for i, f in enumerate(train) if i % 5 == 4]
+    windows = M.window_sets(M.MapRequest(data={}), (val_train, val), (train, test))
+    assert windows["final_sets"] == ["graph.skip=4", "localize.skip=1"] == windows["validation_sets"]
+    assert M.window_sets(M.MapRequest(data={}, sets=("graph.skip=2",)), (val_train, val), (train, test))[
+        "final_sets"] == []
+    assert M.window_sets(M.MapRequest(data={}, sets=("localize.skip=3",)), (val_train, val), (train, test))[
+        "final_sets"] == ["graph.skip=4"]
 
 
 def test_relative_scores_and_the_choice():

@@ -12,6 +12,10 @@
    at each correction scale (:data:`SCALES`); what needs no training is chosen on those predictions:
    the correction scale, then the refinement's threshold (:data:`REFINE_TRIALS`) and whether to refine,
    then the thresholds of the per-frame confidence (:func:`calibrate_confidence`).
+   Windows are spaced by the split (:func:`window_sets`): training windows take every s-th frame, s chosen
+   so that they step through the capture as windows of consecutive test frames do (``windows.matching_skip``:
+   k - 1 under an every-k-th split), and query windows take consecutive frames (``localize.skip`` 1); the
+   candidates the same on the validation split.
    The rule: the smallest sum of the two validation medians, each relative to the smallest among the
    rows compared (:func:`relative_scores`).
 4. The chosen preset trains at the full budget on all training frames, in ``RUN`` itself (a run folder
@@ -54,8 +58,11 @@ from transcamp.refine.runs import config_map
 from transcamp.refine.settings import RefineSettings
 from transcamp.runs import load_checkpoint
 from transcamp.training.loop import RUN_FOLDER, train
+from transcamp.windows import matching_skip
 
-DEFAULT_BUDGET = 2.0
+# the candidates' share: a regressed centre is judged too early below half a full training each (kitti_seq1's
+# validation: 4.3 m after 150 steps, 1.5 m after 300, 0.7 m after 600, 0.6 m after 1200; docs/mapping.md, "Limits")
+DEFAULT_BUDGET = 3.0
 MAX_BUDGET = 3.0
 SCALES = (0.0, 0.5, 1.0)  # correction scales an anchored candidate is predicted at (0: the start alone)
 # refinement settings tried on the chosen candidate's validation predictions: the default and the PnP
@@ -114,7 +121,8 @@ class MapRequest:
     """What `transcamp map` is asked (``bench accuracy``'s ``auto`` row asks the same): the capture's
     data section, the base config the presets refine, further ``--set`` overrides, the budget, the
     candidate presets (default: by the validation split) and the validation rule (default: from the split).
-    ``test_skip``: validation windows take every S-th validation frame (default: the run's ``graph.skip``)."""
+    ``test_skip``: validation windows take every S-th validation frame (default: the run's query skip, 1
+    unless ``sets`` give ``graph.skip``)."""
 
     data: dict
     base: str = "fox"
@@ -161,6 +169,7 @@ class Plan:
     validation_note: str
     frames: dict = field(default_factory=dict)
     device: str = "auto"
+    windows: dict = field(default_factory=dict)
 
     def config(self, preset: str, sets: list[str] = ()) -> dict:
         """The base config with ``preset``, the request's overrides, then ``sets``."""
@@ -168,7 +177,8 @@ class Plan:
                                                *self.request.sets, *sets], preset=preset)
 
     def candidate_config(self, preset: str) -> dict:
-        return self.config(preset, [*self.validation, f"train.steps={self.candidate_steps}"])
+        return self.config(preset, [*self.validation, *self.windows.get("validation_sets", ()),
+                                    f"train.steps={self.candidate_steps}"])
 
     def budget(self) -> dict:
         n, s, c = len(self.presets), self.full_steps, self.candidate_steps
@@ -218,7 +228,26 @@ def plan(request: MapRequest, device: str = "auto") -> Plan:
     frames = {"format": ds.format, "root": str(ds.root), "units": ds.units, "train": len(train_frames),
               "test": len(test_frames), "validation_train": len(val_train), "validation": len(val_frames),
               "intrinsics": all(f.K is not None for f in train_frames)}
-    return Plan(request, steps, per, presets, validation, note, frames, device)
+    windows = window_sets(request, (val_train, val_frames), (train_frames, test_frames))
+    return Plan(request, steps, per, presets, validation, note, frames, device, windows)
+
+
+def window_sets(request: MapRequest, validation: tuple, final: tuple) -> dict:
+    """The windows' spacing of the candidates (on the validation split) and of the final run (on the capture's
+    split): training windows every s-th training frame with s from ``windows.matching_skip``, so that they step
+    through the capture as windows of consecutive test frames do, and query windows of consecutive frames
+    (``localize.skip`` 1). ``graph.skip`` or ``localize.skip`` in the request's sets are kept as given."""
+    given = {text.split("=", 1)[0].strip() for text in request.sets}
+    if "graph.skip" in given:
+        return {"note": "graph.skip as given by --set", "validation_sets": [], "final_sets": []}
+    query = [] if "localize.skip" in given else ["localize.skip=1"]
+    skips = {name: matching_skip(*frames) for name, frames in (("validation", validation), ("final", final))}
+    return {"validation_skip": skips["validation"], "final_skip": skips["final"],
+            "note": f"training windows take {every_nth(skips['final'], 'training frame')} (the candidates' "
+                    f"{every_nth(skips['validation'], 'frame')} of theirs), as far apart as consecutive test frames; "
+                    "query windows take consecutive frames",
+            "validation_sets": [f"graph.skip={skips['validation']}", *query],
+            "final_sets": [f"graph.skip={skips['final']}", *query]}
 
 
 def _reader_every(fmt: str) -> int:
@@ -405,7 +434,7 @@ def make_localizer(request: MapRequest, out: str | Path, device: str = "auto", p
     candidates = [validate_candidate(plan_, p, out / "candidates" / p, device, progress) for p in plan_.presets]
     best, row = choose(candidates)
     refine = choose_refine(best, row, plan_)
-    sets = [f"train.steps={plan_.full_steps}"]
+    sets = [f"train.steps={plan_.full_steps}", *plan_.windows["final_sets"]]
     if row["correction_scale"] is not None:
         sets.append(_set("model.correction_scale", row["correction_scale"]))
     chosen_refine = (refine["chosen"] or {}).get("refine") or {}
@@ -428,6 +457,7 @@ def make_localizer(request: MapRequest, out: str | Path, device: str = "auto", p
         "capture": plan_.frames,
         "validation": {"rule": plan_.validation_note, "sets": plan_.validation,
                        "train_frames": plan_.frames["validation_train"], "frames": plan_.frames["validation"]},
+        "windows": {k: v for k, v in plan_.windows.items() if not k.endswith("_sets")},
         "budget": plan_.budget(),
         "rule": "smallest sum of the validation medians (translation, rotation), each over the smallest of the "
                 "rows compared; refine when a refinement setting scores below the network's poses alone",
@@ -459,7 +489,7 @@ def format_choice(choice: dict) -> str:
              f"{choice['capture']['train']} training frames; validation: {choice['validation']['rule']} "
              f"({choice['validation']['train_frames']} / {choice['validation']['frames']}), test frames unused",
              f"budget: {b['note']} = {b['total_steps']} steps, {b['full_trainings']:g} full trainings (at most "
-             f"{b['limit']:g})"]
+             f"{b['limit']:g})", f"windows: {choice['windows']['note']}"]
     for cand in choice["candidates"]:
         lines.append(f"  {cand['preset']:<7} " + ", ".join(figures(r) for r in cand["rows"]))
     if choice["refine"]["rows"]:
@@ -494,7 +524,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="steps of one full training (default: the base config's train.steps)")
     parser.add_argument("--budget", type=float, default=DEFAULT_BUDGET,
                         help=f"all training in full trainings, above 1 and at most {MAX_BUDGET:g} (default "
-                             f"{DEFAULT_BUDGET:g}: the candidates share one full training's steps)")
+                             f"{DEFAULT_BUDGET:g}: each of the four default candidates trains half a full training)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a config override for every candidate and the final run (repeatable)")
     parser.add_argument("--cache", type=Path, default=None,

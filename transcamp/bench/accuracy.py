@@ -175,7 +175,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="S",
-        help="test windows take every S-th test frame (default: the run's graph.skip, as "
+        help="test windows take every S-th test frame (default: the run's localize.skip, else graph.skip, as "
         "`transcamp eval`); with --set graph.skip=k-1 and --test-skip 1, training and test "
         "windows span the same capture time under the every-k-th protocol",
     )
@@ -283,7 +283,9 @@ def plan_capture(args, spec: CaptureSpec, names: list[str], variants: list[str],
                              "frames of the training split)")
 
     def auto(seed: int) -> MapRequest:
-        return MapRequest(data=spec.data_section(data), base=spec.config, sets=(f"cache.dir={cache}", *user_sets,
+        # map spaces its windows itself (mapping.window_sets): the rows' graph.skip is not passed on
+        own = tuple(s for s in user_sets if s.split("=", 1)[0].strip() != "graph.skip")
+        return MapRequest(data=spec.data_section(data), base=spec.config, sets=(f"cache.dir={cache}", *own,
                           f"train.seed={seed}"), steps=args.steps, holdout_every=spec.validation_every,
                           test_skip=args.test_skip)
 

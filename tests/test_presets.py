@@ -24,6 +24,13 @@ from transcamp.model.network import ModelConfig
 REPO = Path(__file__).resolve().parents[1]
 # the sets of the Makefile's bench-accuracy target (skip: k - 1 of each capture's every-k-th protocol)
 BENCH_SETS = ["train.steps=1200", "loss.rho=l1", "graph.two_view=true"]  # (and --test-skip 1)
+# the benchmark's settings the fox and kitti configs carry since the presets (the spec of a capture split every
+# k-th frame on fox's config sets graph.skip k - 1 itself): keys -> value for a split of every k-th frame
+BEST_KNOWN = {("graph", "skip"): lambda k: k - 1, ("train", "steps"): lambda k: 1200,
+              ("loss", "rho"): lambda k: "l1", ("localize", "skip"): lambda k: 1}
+BEST_KNOWN_CONFIGS = ("fox", "kitti")
+# presets changed since, each on validation splits (BENCHMARKS.md): preset -> {(section, key): value now}
+PRESET_CHANGES = {"walk": {("model", "anchor_ray_weights"): "learned", ("model", "correction_scale"): 0.0}}
 
 
 def _git(*args: str) -> subprocess.CompletedProcess:
@@ -47,7 +54,7 @@ def git_before(path: str) -> str:
 
 
 # model keys added after the presets: their defaults keep the behaviour of before (e.g. no gate)
-MODEL_KEYS_ADDED_SINCE = ("correction_gate",)
+MODEL_KEYS_ADDED_SINCE = ("correction_gate", "anchor_ray_weights")
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +109,13 @@ def test_each_capture_spec_resolves_as_before(name, bench_sets, before, tmp_path
         # presets now do): without it the spec alone started from the anchors' own poses
         assert (resolved["graph"]["two_view"], now["graph"]["two_view"]) == (new.name == "synth", True)
         resolved["graph"]["two_view"] = True
+    if new.config in BEST_KNOWN_CONFIGS:
+        for (section, key), value in BEST_KNOWN.items():
+            assert now[section][key] == value(new.split), (section, key)
+            resolved[section][key] = value(new.split)
+    for (section, key), value in PRESET_CHANGES.get(new.preset, {}).items():
+        assert now[section][key] == value, (section, key)
+        resolved[section][key] = value
     assert now == resolved
     if name != "synth":
         assert new.preset in preset_names() and len(new.overrides) < len(old.overrides)
@@ -113,6 +127,10 @@ def test_packaged_configs_change_only_by_their_presets(before):
         after = load_config(path.stem, ["data.root=/x"])
         name = yaml.safe_load(path.read_text()).get("preset")
         changed = {(s, k) for s in after if isinstance(after[s], dict) for k in after[s] if after[s][k] != old[s][k]}
+        if path.stem in BEST_KNOWN_CONFIGS:
+            every = after["data"]["split_every"]
+            assert {(s, k): after[s][k] for s, k in BEST_KNOWN} == {sk: v(every) for sk, v in BEST_KNOWN.items()}
+            changed -= set(BEST_KNOWN)
         preset = load_preset(name) if name else {}
         assert changed <= {(s, k) for s in preset for k in preset[s]}, path.name
         for section, key in changed:
@@ -175,7 +193,7 @@ BAD = {"variant": "nope", "hidden_dim": 3, "heads": 0, "mpnn_layers": -1, "graph
        "edge_head": "both", "input_norm": "l1", "anchor": "nearest", "anchor_votes": 0, "anchor_frame": "anchor",
        "anchor_geometry": "true-ish", "anchor_triangulate": 1, "anchor_ray_sigma_deg": -1.0,
        "anchor_translation": "anchor", "correction_scale": 1.5, "correction_threshold": -0.1,
-       "correction_gate": "open"}
+       "correction_gate": "open", "anchor_ray_weights": "weighted"}
 
 
 @pytest.mark.parametrize("key", sorted(DEFAULTS["model"]))

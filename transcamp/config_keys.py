@@ -37,9 +37,11 @@ DEFAULTS: dict[str, Any] = {
         "holdout_sequences": None,  # validation: these training sequences are the "test" split
     },
     "cache": {"dir": None},
-    # what `transcamp localize` does without being told: refine (`transcamp map` sets it where refinement
-    # beat the network's poses on its validation split; `localize --no-refine` overrides it)
-    "localize": {"refine": False},
+    # what `transcamp localize` (and eval, serve) do without being told: refine (`transcamp map` sets it where
+    # refinement beat the network's poses on its validation split; `localize --no-refine` overrides it), and
+    # the query windows' skip (null: graph.skip; 1 where graph.skip spaces the training windows as consecutive
+    # query frames are spaced, as `transcamp map` and the every-k-th configs do; localize --skip overrides it)
+    "localize": {"refine": False, "skip": None},
     "backbone": {
         "name": "efficientnet_lite0",
         "weights": "imagenet",
@@ -95,6 +97,7 @@ DEFAULTS: dict[str, Any] = {
         "anchor_geometry": False,       # two-view geometry of each (anchor, node) pair as input
         "anchor_triangulate": 0,        # >= 2: centre starts where the rays from the k nearest anchors meet
         "anchor_ray_sigma_deg": 0.0,    # > 0: that meeting point robust to wrong rays (Cauchy scale, degrees)
+        "anchor_ray_weights": "fixed",  # fixed | learned: the graph weights each anchor's ray of that meeting point
         "anchor_translation": "start",  # start | regressed: the centre corrects the start, or is regressed
         "correction_scale": 1.0,        # anchored prediction: p + s * correction (prediction only)
         "correction_threshold": 0.0,    # anchored prediction: corrections soft-thresholded by their shift
@@ -118,6 +121,9 @@ DEFAULTS: dict[str, Any] = {
         "nesterov": False,
         "weight_decay": 0.0,
         "grad_clip": None,
+        # the learned ray weights' (model.anchor_ray_weights) learning rate over the rest's: at 1 they stayed
+        # near 1 on roof's validation split (0.198 su against 0.063 at 10; BENCHMARKS.md, "Learned ray weights")
+        "ray_lr_scale": 10.0,
     },
     "train": {
         "steps": 2000,
@@ -233,6 +239,7 @@ MODEL_CHECKS: dict[str, tuple] = {
                          "in [0, 1] (0: the anchors' start alone, 1: the correction as trained)"),
     "correction_threshold": (_number, ">= 0 (normalised translation units; 0: off)"),
     "correction_gate": _one_of("none", "learned"),
+    "anchor_ray_weights": _one_of("fixed", "learned"),
 }
 assert set(MODEL_CHECKS) == set(DEFAULTS["model"])
 # one check per key of the confidence section: (test, what a valid value is)

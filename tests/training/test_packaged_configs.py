@@ -45,3 +45,18 @@ def test_packaged_config_trains_with_anchors_and_amp_and_localizes(name, device,
         table = read_poses(out.out)
         assert len(table.names) == 4
         assert torch.isfinite(torch.as_tensor(table.t)).all() and torch.isfinite(torch.as_tensor(table.q)).all()
+
+
+@pytest.mark.filterwarnings("ignore:.*random.*:UserWarning")
+@pytest.mark.parametrize("preset", sorted(p.stem for p in (CONFIG_DIR / "presets").glob("*.yaml")))
+def test_every_preset_trains_with_amp_and_localizes(preset, synth_scene, tmp_path):
+    """Each preset's own model options (walk: the learned ray weights) train under CPU autocast and localize."""
+    (tmp_path / "q").mkdir()
+    queries = copy_test_images(tmp_path / "q", synth_scene, 4)
+    cfg = load_config("synth", [*_overrides("synth", synth_scene, tmp_path / "cache", False, True, "cpu"),
+                                f"preset={preset}"])
+    assert cfg["train"]["amp_cpu"] is True
+    assert preset != "walk" or cfg["model"]["anchor_ray_weights"] == "learned"
+    assert train(cfg, tmp_path / "run", progress=False).step == 3
+    table = read_poses(localize(tmp_path / "run", queries, tmp_path / "poses.txt", device="cpu", progress=False).out)
+    assert len(table.names) == 4 and torch.isfinite(torch.as_tensor(table.t)).all()

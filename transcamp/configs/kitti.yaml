@@ -13,9 +13,13 @@ backbone:
   name: efficientnet_lite0
   weights: imagenet
   short_side: 256
+# the benchmark's settings (BENCHMARKS.md, "The command's flags"): training windows every 4th training frame
+# (k - 1 under the every-5th split: as far apart as consecutive test frames), query windows of consecutive
+# frames (localize.skip), the L1 loss and 1200 steps; for another split set graph.skip to k - 1, or let
+# `transcamp map` space the windows itself
 graph:
   window: 4
-  skip: 1
+  skip: 4
   max_keypoints: 1024
   long_side: 1226
 model:
@@ -30,8 +34,12 @@ optim:
   lr_start: 1.0e-3
   lr_end: 1.0e-5
   weight_decay: 1.0e-4
+loss:
+  rho: l1
+localize:
+  skip: 1
 train:
-  steps: 600
+  steps: 1200
   batch: 8
   eval_every: 200
   checkpoint_every: 200

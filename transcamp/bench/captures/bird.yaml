@@ -6,8 +6,10 @@ format: llff
 root: bird
 split: {every: 8}
 config: fox
-# the orbit preset (transcamp/configs/presets/orbit.yaml), no override of its own:
+# the orbit preset (transcamp/configs/presets/orbit.yaml); the fox config's windows are for its every-4th split:
+# every 8th here, so training windows take every 7th training frame (k - 1)
 preset: orbit
+overrides: [graph.skip=7]
 # triangulated anchors (docs/model.md, "Anchors"), chosen on this capture's validation split against
 # the plain network (BENCHMARKS.md, "Anchors per capture"); every-k-th test frames sit next to training
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)

@@ -7,8 +7,10 @@ format: nerf
 root: roof
 split: {every: 8}
 config: fox
-# the walk preset (transcamp/configs/presets/walk.yaml), no override of its own:
+# the walk preset (transcamp/configs/presets/walk.yaml); the fox config's windows are for its every-4th split:
+# every 8th here, so training windows take every 7th training frame (k - 1)
 preset: walk
+overrides: [graph.skip=7]
 # triangulated anchors (docs/model.md, "Anchors"), chosen on this capture's validation split against
 # the plain network (BENCHMARKS.md, "Anchors per capture"); every-k-th test frames sit next to training
 # frames, so training anchors may be the frame's own neighbours (anchor_exclude 0)
@@ -17,9 +19,9 @@ preset: walk
 # two-view geometry by the default LO-RANSAC at 1 px, not 2: chosen on the validation split against 2 px and
 # USAC_MAGSAC at 1 px (BENCHMARKS.md, "The two-view estimator")
 # the anchors' rays meet robustly (model.anchor_ray_sigma_deg 1): chosen on the validation splits of fox,
-# roof, bird and the synthetic walks against least squares and 0.5-10 deg; then half the learned correction
-# at prediction (model.correction_scale 0.5), chosen on this capture's validation split, two seeds, against
-# 0 (the start alone) and 1 (scripts/choose_correction.py; BENCHMARKS.md, "The learned correction")
+# roof, bird and the synthetic walks against least squares and 0.5-10 deg; then the rays weighed by the graph
+# (model.anchor_ray_weights learned) and the start alone at prediction, chosen on this capture's validation
+# split, three seeds, against the fixed weights at scales 0, 0.5 and 1 (BENCHMARKS.md, "Learned ray weights")
 recall:
   translation: 0.25
   rotation_deg: 5.0

@@ -5,7 +5,7 @@
 # Training anchors may be a frame's own neighbours (anchor_exclude 0), as test frames of an every-k-th
 # protocol sit next to training frames; dropout 0.1 in the MPNN, graph and temporal layers.
 # Chosen on the validation splits of fox, roof and bird (BENCHMARKS.md, "Anchors per capture", "Dropout",
-# "The learned correction and the meeting of the rays"); the bird capture's spec is this preset alone.
+# "The learned correction and the meeting of the rays"); the bird capture's spec is this preset (and its windows' skip).
 graph:
   two_view: true   # the anchors' pairs need their two-view poses (without, the start is the anchor's pose)
 model:

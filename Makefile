@@ -54,7 +54,7 @@ bench-graph: $(STAMP)
 # the command of BENCHMARKS.md
 bench-accuracy: $(STAMP)
 	$(VENV)/bin/transcamp bench accuracy --captures fox,kitti_seq1,roof,bird \
-	    --variants transcamp,no-mpnn,graph,temporal,posenet,retrieval,transcamp+refine,retrieval+refine \
+	    --variants transcamp,no-mpnn,graph,temporal,posenet,retrieval,transcamp+refine,retrieval+refine,auto \
 	    --seed 0,1,2 --out runs/bench/accuracy \
 	    --steps 1200 --set loss.rho=l1 --set graph.two_view=true --set fox:graph.skip=3 \
 	    --set kitti_seq1:graph.skip=4 --set roof:graph.skip=7 --set bird:graph.skip=7 --test-skip 1

@@ -7,4 +7,4 @@ and ``serve``), ``refine`` (geometric refinement), ``evaluate``, ``mapping`` (``
 ``view`` (the 3D page), ``score`` and ``formats`` (peer poses files), ``bench``.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

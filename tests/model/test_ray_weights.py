@@ -12,7 +12,7 @@ from transcamp.config import load_config
 from transcamp.errors import TransCampError
 from transcamp.loss import GraphLoss
 from transcamp.model import ModelConfig, build_model
-from transcamp.model.network import RAY_INPUTS
+from transcamp.model.rays import RAY_INPUTS, ray_inputs
 from transcamp.poses import intersect_rays
 
 C, K = 24, 4
@@ -78,8 +78,9 @@ def test_ray_inputs_shapes_masks_and_gradients():
     batch["anchor_geom"][0, 0, 1, 7] = 0.0    # an unverified pair: its ray is not valid
     origins, rays, valid = model._rays(batch["anchor_index"], batch["anchor_geom"])
     point = model._triangulated(batch["anchor_index"], batch["anchor_geom"])[0]
-    inputs = model._ray_inputs(batch["features"], batch["anchor_index"], batch["anchor_geom"], origins, rays, valid,
-                               point)
+    idx, geom = batch["anchor_index"], batch["anchor_geom"]
+    inputs = ray_inputs(batch["features"], model.anchor_feat[idx], geom[..., 7], origins, rays, valid, point,
+                        model.ray_sigma)
     B, N = batch["node_mask"].shape
     assert inputs.shape == (B, N, K, RAY_INPUTS) and torch.isfinite(inputs).all()
     assert (inputs[0, 0, 1] == 0).all() and inputs[0, 0, 0, 0] == 1

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from typing import Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 
@@ -87,23 +85,3 @@ class CorrectionGate(nn.Module):
     def forward(self, h: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.mlp(torch.cat((h, quality.to(h.dtype)), -1)))
 
-
-class RayWeights(nn.Module):
-    """How much each anchor's ray counts where the rays meet: ``w = softplus(MLP([h_i ⊕ r_ik])) [B,N,k]``.
-
-    ``h [B,N,D]`` the node's final features, ``rays [B,N,k,F]`` each ray's own inputs (the anchored
-    network's :meth:`~transcamp.model.network.TransCamP._ray_inputs`). The last layer starts at zero
-    with the bias of ``softplus(b) = 1``: every ray starts at weight 1, the fixed robust meeting point.
-    """
-
-    def __init__(self, dim: int, ray_dim: int):
-        super().__init__()
-        hidden = max(16, dim // 4)
-        self.node = nn.Linear(dim, hidden)
-        self.mlp = nn.Sequential(nn.Linear(hidden + ray_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-        nn.init.zeros_(self.mlp[2].weight)
-        nn.init.constant_(self.mlp[2].bias, math.log(math.e - 1.0))
-
-    def forward(self, h: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
-        node = torch.relu(self.node(h)).unsqueeze(-2).expand(-1, -1, rays.shape[-2], -1)
-        return F.softplus(self.mlp(torch.cat((node, rays.to(h.dtype)), -1))).squeeze(-1)

@@ -36,12 +36,12 @@ from ..errors import TransCampError
 from ..poses import intersect_rays_tensor, quat_multiply_tensor
 from .backbones import OUT_DIMS, build_backbone
 from .graph_transformer import GraphTransformerLayer
-from .heads import AbsolutePoseHead, CorrectionGate, RayWeights, RelativePoseHead, unit_canonical
+from .heads import AbsolutePoseHead, CorrectionGate, RelativePoseHead, unit_canonical
 from .mpnn import CorrespondenceEncoder, MPNNLayer
+from .rays import RayWeights, ray_inputs, weighted_meeting
 from .temporal import TemporalEncoder
 
 VARIANTS = NETWORK_VARIANTS
-RAY_INPUTS = 7  # each anchor ray's inputs to the learned ray weights (TransCamP._ray_inputs)
 
 
 _M = DEFAULTS["model"]
@@ -180,10 +180,10 @@ class TransCamP(nn.Module):
     ``cfg.correction_gate="learned"``: each node also predicts ``gate [B,N]`` in [0, 1], the share
     of its correction it takes, in training too (:meth:`_start_quality` lists the gate's inputs).
     ``cfg.anchor_ray_weights="learned"``: the triangulated centre is solved again after the graph
-    layers, each anchor's ray weighted by :class:`~transcamp.model.heads.RayWeights` from the node's
-    final features and the ray's own inputs (:meth:`_ray_inputs`); in training the output also holds
-    that centre alone, ``start_t [B,N,3]``, which the loss supervises beside ``t`` (prediction at
-    ``correction_scale 0`` is that start).
+    layers, each anchor's ray weighted by :class:`~transcamp.model.rays.RayWeights` from the node's
+    final features and the ray's own inputs (:func:`~transcamp.model.rays.ray_inputs`); in training
+    the output also holds that centre alone, ``start_t [B,N,3]``, which the loss supervises beside
+    ``t`` (prediction at ``correction_scale 0`` is that start).
 
     ``load_backbone_weights=False`` builds the backbone without loading ImageNet weights (for
     restoring a checkpoint, which carries them).
@@ -246,7 +246,7 @@ class TransCamP(nn.Module):
         quality_dim = 2 + (1 if self.anchor_geometry else 0) + (4 if self.anchor_triangulate else 0)
         self.gate_head = CorrectionGate(D, quality_dim) if self.gated else None
         self.ray_weighted = self.anchor_triangulate > 0 and cfg.anchor_ray_weights == "learned"
-        self.ray_head = RayWeights(D, RAY_INPUTS) if self.ray_weighted else None
+        self.ray_head = RayWeights(D) if self.ray_weighted else None
 
     # ------------------------------------------------------------------ anchors
     def set_anchors(self, features: torch.Tensor, q: torch.Tensor, t: torch.Tensor) -> None:
@@ -310,30 +310,6 @@ class TransCamP(nn.Module):
         valid = (geom[..., 7] > 0) & ((direction * direction).sum(-1) > 0.25)
         rays = _quat_rotate(pose[..., :4], direction)
         return pose[..., 4:].double(), rays.double(), valid.double()
-
-    def _ray_inputs(self, x: torch.Tensor, idx: torch.Tensor, geom: torch.Tensor, origins: torch.Tensor,
-                    rays: torch.Tensor, valid: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
-        """``[B,N,k,RAY_INPUTS]``, what each ray says of itself, free of the scene's scale: valid, the
-        pair's score, ``log(1 + a/σ)`` of its angle ``a`` to the fixed meeting point ``point``, the log of
-        its distance to that point over the rays' mean, whether the point is in front, its rank among
-        the anchors by similarity (training draws the anchors in random order, prediction takes them
-        best first: the rank by similarity is the same in both), and the cosine similarity of the
-        node's and the anchor's features. Zero where not valid."""
-        eps = 1e-12
-        u = rays / (rays * rays).sum(-1, keepdim=True).sqrt().clamp_min(eps)
-        offset = point.double().unsqueeze(-2) - origins
-        depth = (offset * u).sum(-1)
-        dist = (offset * offset).sum(-1).sqrt()
-        across = offset - depth.unsqueeze(-1) * u
-        sine = (across * across).sum(-1).sqrt() / dist.clamp_min(eps)
-        mean = (dist * valid).sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1.0)
-        ratio = (dist.clamp_min(eps) / mean.clamp_min(eps)).log().clamp(-3.0, 3.0)
-        sigma = self.ray_sigma if self.ray_sigma > 0.0 else math.radians(1.0)
-        sim = (F.normalize(x, dim=-1).unsqueeze(-2) * F.normalize(self.anchor_feat[idx], dim=-1)).sum(-1)
-        rank = torch.argsort(torch.argsort(-sim, dim=-1), dim=-1).double() / float(max(idx.shape[-1] - 1, 1))
-        parts = [valid, geom[..., 7].double(), torch.log1p(sine / sigma), ratio, (depth > 0).double(), rank,
-                 sim.double()]
-        return (torch.stack(parts, -1) * valid.unsqueeze(-1)).to(x.dtype)
 
     def _agreement(self, idx: torch.Tensor) -> torch.Tensor:
         """``[B,N,2]``: how far the anchors ``idx [B,N,k]`` disagree, the RMS distance of their centres
@@ -485,8 +461,8 @@ class TransCamP(nn.Module):
             agreement = self._agreement(ranked[..., :n])
             if self.ray_weighted:
                 origins, directions, valid = self._rays(ranked[..., :n], geom[..., :n, :])
-                rays = (origins, directions, valid, self._ray_inputs(x, ranked[..., :n], geom[..., :n, :], origins,
-                                                                     directions, valid, centre[0]))
+                rays = (origins, directions, valid, ray_inputs(x, self.anchor_feat[ranked[..., :n]], geom[..., :n, 7],
+                                                               origins, directions, valid, centre[0], self.ray_sigma))
         passes = 1 if self.training else min(self.anchor_votes, ranked.shape[-1])
         outs = [self._forward_once(batch, x, fmap, ranked[..., k], geom[..., k, :] if geom is not None else None,
                                    centre, agreement, rays) for k in range(passes)]
@@ -556,10 +532,7 @@ class TransCamP(nn.Module):
         start_t: Optional[torch.Tensor] = None
         ray_head = self.ray_head
         if ray_head is not None and rays is not None and centre is not None:
-            weights = ray_head(h, rays[3]).double() * rays[2]
-            # relative weights: rescaled to the valid rays' count, which is what decides whether the rays met
-            weights = weights * (rays[2].sum(-1, keepdim=True) / weights.sum(-1, keepdim=True).clamp_min(1e-12))
-            point, _, ok = intersect_rays_tensor(rays[0], rays[1], weights, self.ray_sigma)
+            point, ok = weighted_meeting(ray_head(h, rays[3]), rays[0], rays[1], rays[2], self.ray_sigma)
             met = (centre[1][..., 0] > 0.5) & ok   # where the fixed start was the rays' meeting point too
             start_t = torch.where(met.unsqueeze(-1), point.to(p.dtype), p[..., 4:]) * keep
             p = torch.cat((p[..., :4], start_t), -1)

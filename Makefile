@@ -26,7 +26,7 @@ test: lint
 FAST_TESTS := tests/datasets tests/model tests/graph/test_features.py tests/graph/test_viewgraph.py \
     tests/refine/test_refine.py tests/refine/test_triangulate.py tests/training/test_ema.py \
     tests/training/test_sampler.py tests/test_cli_errors.py tests/test_convert.py tests/test_formats.py \
-    tests/test_io.py tests/test_loss.py tests/test_messages.py tests/test_metrics.py tests/test_posefile.py \
+    tests/test_digests.py tests/test_io.py tests/test_loss.py tests/test_messages.py tests/test_metrics.py tests/test_posefile.py \
     tests/test_poses.py tests/test_score.py tests/test_structure.py tests/test_windows.py
 
 test-fast: lint

@@ -6,7 +6,8 @@ once the image is replaced; keyed by the bytes' hash it computes them again. Has
 is done once per file and process: the digest is remembered with the file's size, modification
 and change times, inode and device ("size and mtime backed by a content hash"), and a file
 modified in the last seconds is hashed again each time (its timestamp may not yet tell a
-later write apart).
+later write apart). At most :data:`MEMO_FILES` digests are remembered, the least recently used
+forgotten first, so that a long-running service localizing new files does not grow without bound.
 """
 
 from __future__ import annotations
@@ -14,14 +15,16 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 from transcamp.errors import TransCampError
 
 DIGEST_CHARS = 32  # hex characters kept of the SHA-256 (128 bits)
 RACY_NS = 2_000_000_000  # a file modified this recently is not remembered (coarse file system clocks)
+MEMO_FILES = 65_536  # digests remembered per process (about 20 MB)
 
-_MEMO: dict[str, tuple[tuple, str]] = {}
+_MEMO: OrderedDict[str, tuple[tuple, str]] = OrderedDict()
 
 
 def _stamp(st: os.stat_result) -> tuple:
@@ -35,6 +38,7 @@ def image_digest(path: str | Path) -> str:
         st = os.stat(key)
         hit = _MEMO.get(key)
         if hit is not None and hit[0] == _stamp(st):
+            _MEMO.move_to_end(key)
             return hit[1]
         with open(key, "rb") as fh:
             digest = hashlib.file_digest(fh, "sha256").hexdigest()[:DIGEST_CHARS]
@@ -45,4 +49,7 @@ def image_digest(path: str | Path) -> str:
         raise TransCampError(f"image {path}: cannot read it ({exc.strerror or exc})") from exc
     if _stamp(after) == _stamp(st) and time.time_ns() - max(st.st_mtime_ns, st.st_ctime_ns) > RACY_NS:
         _MEMO[key] = (_stamp(st), digest)
+        _MEMO.move_to_end(key)
+        while len(_MEMO) > MEMO_FILES:
+            _MEMO.popitem(last=False)
     return digest

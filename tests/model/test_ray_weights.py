@@ -157,3 +157,30 @@ def test_the_option_is_checked():
     with pytest.raises(TransCampError, match="anchor_ray_weights"):
         load_config("synth", ["model.anchor_ray_weights=open"])
     assert ModelConfig().anchor_ray_weights == "fixed"
+
+
+def test_start_distributions_script(tmp_path_factory, synth_scene, tmp_path, capsys):
+    """scripts/start_distributions.py: the training frames' starts as training draws their anchors, beside the
+    predicted frames' (one row each), and a plot; a run without triangulation is one line and exit 2."""
+    import runpy
+    from pathlib import Path
+
+    from helpers import tiny_run
+
+    from transcamp.evaluate import evaluate_run
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "start_distributions.py"
+    main = runpy.run_path(str(script), run_name="start_distributions")["main"]
+    run = tiny_run(tmp_path_factory, synth_scene, "transcamp", "model.anchor=retrieval", "model.anchor_geometry=true",
+                   "model.anchor_triangulate=3", "train.anchor_exclude=1", "model.anchor_ray_sigma_deg=1.0",
+                   label="triangulated")
+    evaluate_run(run, out_dir=run / "eval-test", device="cpu", graph_plot=False, progress=False, force=True,
+                 correction={"scale": 0.0})
+    assert main([str(run), "--out", str(tmp_path / "d.png")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line.split() for line in lines if " training " in line or " predicted " in line]
+    assert [r[1] for r in rows] == ["training", "predicted"] and int(rows[0][2]) > int(rows[1][2]) > 0
+    assert all(float(v) >= 0 for r in rows for v in r[3:]) and (tmp_path / "d.png").stat().st_size > 0
+    assert main([str(tiny_run(tmp_path_factory, synth_scene, "posenet"))]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not a triangulating anchored run" in err and len(err.splitlines()) == 1

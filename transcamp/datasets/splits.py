@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from transcamp.datasets import common
+from transcamp.datasets.common import read_lines
 from transcamp.datasets.frame import Frame
 from transcamp.errors import TransCampError
 
@@ -30,7 +30,7 @@ def every_kth(frames: list[Frame], k: int) -> list[Frame]:
 
 def read_sequence_entries(path: Path) -> list[tuple[int, str]]:
     """``(line number, name)`` listed one per line (``#`` comments and blank lines ignored)."""
-    lines = common.read_lines(path, "split file")
+    lines = read_lines(path, "split file")
     entries = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(lines, 1)]
     entries = [(i, n) for i, n in entries if n]
     if not entries:

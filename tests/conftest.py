@@ -1,4 +1,4 @@
-"""Shared fixtures: the real captures in ../shared/data and a small synthetic scene."""
+"""Shared fixtures: the real captures in ../shared/data, a small synthetic scene and a tiny run on it."""
 
 from __future__ import annotations
 
@@ -67,3 +67,12 @@ def synth_scene(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth")
     synthesize(out, seed=0, num_sequences=3, frames_per_sequence=24, test_sequences=1)
     return out
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, synth_scene) -> Path:
+    """The default tiny run on the synthetic scene (``helpers.tiny_run``, trained once per session); a module
+    that needs another run defines its own ``run_dir``."""
+    from helpers import tiny_run
+
+    return tiny_run(tmp_path_factory, synth_scene)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import tiny_overrides, tiny_run
+from helpers import tiny_overrides
 
 from transcamp import confidence as C
 from transcamp import mapping as M
@@ -103,11 +103,6 @@ def test_calibration_passes_the_most_frames_at_the_precision():
     assert ok.tolist() == [True] * 30 + [False] * 5
     # all frames good: the thresholds stay the rule's
     assert C.calibrate(good, RULE, 0.05, 5.0)["min_inliers"] == RULE["min_inliers"]
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
 
 
 def test_eval_and_localize_write_the_same_confidence(run_dir, synth_scene, tmp_path):

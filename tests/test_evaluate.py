@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,11 +17,6 @@ from transcamp.graph.cache import GraphCache, window_pairs
 from transcamp.graph.prepare import graph_cache_dir, neighbour_count
 from transcamp.predict import inference_windows
 from transcamp.runs import load_run
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
 
 
 def test_eval_writes_every_output_and_matches_score(run_dir, tmp_path, capsys):

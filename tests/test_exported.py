@@ -20,11 +20,6 @@ pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
-
-
-@pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
     return copy_test_images(tmp_path_factory.mktemp("exported-query"), synth_scene, 8)
 

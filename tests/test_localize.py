@@ -22,11 +22,6 @@ from transcamp.runs import load_run
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
-
-
-@pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
     """Ten test-sequence images plus a blank one that cannot match anything."""
     folder = copy_test_images(tmp_path_factory.mktemp("query"), synth_scene, 10)

@@ -22,11 +22,6 @@ from transcamp.posefile import read_poses
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
-
-
-@pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
     return copy_test_images(tmp_path_factory.mktemp("query"), synth_scene, 4)
 

@@ -28,11 +28,6 @@ ANCHORED = ("model.anchor=retrieval", "model.anchor_geometry=true", "model.ancho
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
-
-
-@pytest.fixture(scope="module")
 def query_folder(tmp_path_factory, synth_scene) -> Path:
     """Six test-walk images and a blank one that matches nothing."""
     folder = copy_test_images(tmp_path_factory.mktemp("localizer-query"), synth_scene, 6)

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from helpers import copy_test_images, tiny_overrides, tiny_run
+from helpers import copy_test_images, tiny_overrides
 
 from transcamp import cli
 from transcamp.posefile import read_poses, write_poses
@@ -142,11 +142,6 @@ def test_a_full_disk_is_one_line_naming_the_file(full_disk, tmp_path, capsys):
     assert cli.main(["convert", "--in", str(src), "--out", str(out)]) == 2
     assert one_error_line(capsys, "convert") == f"transcamp convert: error: cannot write {out}: {NO_SPACE}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.txt"]  # no temporary file left behind
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
 
 
 def test_a_full_disk_in_eval_localize_and_train(full_disk, run_dir, synth_scene, tmp_path, capsys):

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import tiny_run
 
 from transcamp import cli
 from transcamp.errors import TransCampError
@@ -27,11 +26,6 @@ class Payload:
 
     def __reduce__(self):
         return (os.system, (f"touch {self.marker}",))
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
 
 
 def hostile_copy(run_dir: Path, tmp_path: Path) -> tuple[Path, Path]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from helpers import copy_test_images, tiny_run
+from helpers import copy_test_images
 
 from transcamp.client import Client, ServiceError
 from transcamp.localize import localize
@@ -52,11 +52,6 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, synth_scene) -> Path:
-    return tiny_run(tmp_path_factory, synth_scene)
 
 
 @pytest.fixture(scope="module")

@@ -297,9 +297,14 @@ class TransCamP(nn.Module):
         square root of the rays' spread (about the sine of the angle between them).
         """
         origins, rays, valid = self._rays(idx, geom)
+        return self._meeting(origins, rays, valid, geom.dtype)
+
+    def _meeting(self, origins: torch.Tensor, rays: torch.Tensor, valid: torch.Tensor,
+                 dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_triangulated` of the rays :meth:`_rays` gave."""
         # in float64: the reweighted solve amplifies float32 rounding (an export would not match)
         point, spread, ok = intersect_rays_tensor(origins, rays, valid, self.ray_sigma)
-        return point.to(geom.dtype), torch.stack((ok.to(geom.dtype), spread.clamp_min(0.0).sqrt().to(geom.dtype)), -1)
+        return point.to(dtype), torch.stack((ok.to(dtype), spread.clamp_min(0.0).sqrt().to(dtype)), -1)
 
     def _rays(self, idx: torch.Tensor, geom: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(origins, directions [B,N,k,3], valid [B,N,k])`` in float64 of anchors ``idx [B,N,k]``: each
@@ -457,10 +462,10 @@ class TransCamP(nn.Module):
                 raise TransCampError(f"this model triangulates from {self.anchor_triangulate} anchors per node, "
                                      f"batch anchor_index has {ranked.shape[-1]}")
             n = self.anchor_triangulate
-            centre = self._triangulated(ranked[..., :n], geom[..., :n, :])
+            origins, directions, valid = self._rays(ranked[..., :n], geom[..., :n, :])
+            centre = self._meeting(origins, directions, valid, geom.dtype)
             agreement = self._agreement(ranked[..., :n])
             if self.ray_weighted:
-                origins, directions, valid = self._rays(ranked[..., :n], geom[..., :n, :])
                 rays = (origins, directions, valid, ray_inputs(x, self.anchor_feat[ranked[..., :n]], geom[..., :n, 7],
                                                                origins, directions, valid, centre[0], self.ray_sigma))
         passes = 1 if self.training else min(self.anchor_votes, ranked.shape[-1])
